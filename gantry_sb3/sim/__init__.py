@@ -1,0 +1,32 @@
+"""The production-line simulator. Knows nothing of Gymnasium or Stable-Baselines3."""
+
+from gantry_sb3.sim.config import FailureConfig, LineConfig, LoaderConfig
+from gantry_sb3.sim.controllers import FifoController, RandomController
+from gantry_sb3.sim.line import (
+    ActionSpace,
+    Completion,
+    Controller,
+    Kind,
+    Line,
+    LineSnapshot,
+    LineStats,
+    MachineState,
+    RewardType,
+)
+
+__all__ = [
+    "ActionSpace",
+    "Completion",
+    "Controller",
+    "FailureConfig",
+    "FifoController",
+    "Kind",
+    "Line",
+    "LineConfig",
+    "LineSnapshot",
+    "LineStats",
+    "LoaderConfig",
+    "MachineState",
+    "RandomController",
+    "RewardType",
+]

@@ -1,0 +1,1 @@
+"""Per-agent Gymnasium views over the shared line (imported as ``gantry_sb3.wrappers``)."""
