@@ -90,9 +90,8 @@ class FifoController:
     def _idle(line: Line, i: int, pos: int) -> int:
         lo, hi = line.areas[i]
         for j, away in ((i - 1, pos + 1), (i + 1, pos - 1)):
-            if 0 <= j < line.n_loaders and line.loader_blocked(j) and line.blocked_by(j) == i:
-                if lo <= away <= hi:
-                    return away
+            if 0 <= j < line.n_loaders and line.blocked_by(j) == i and lo <= away <= hi:
+                return away
         return line.actions.wait
 
     @staticmethod
