@@ -1,0 +1,7 @@
+description: "Study exp. 6: 5x2 line, work areas split at Station_E/F (six work stations each)"
+line:
+  steps: 5
+  machines_per_step: 2
+  loaders:
+    - {area: [Conveyor_In, Station_F]}
+    - {area: [Station_E, Conveyor_Out]}
