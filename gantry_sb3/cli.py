@@ -26,7 +26,9 @@ def fail(message: str, code: int = 2) -> NoReturn:
     raise typer.Exit(code)
 
 
-PresetOpt = Annotated[str | None, typer.Option("--preset", "-p", help="preset name (see `presets`)")]
+PresetOpt = Annotated[
+    str | None, typer.Option("--preset", "-p", help="preset name (see `presets`)")
+]
 ConfigOpt = Annotated[Path | None, typer.Option("--config", "-c", help="YAML config file")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="print one JSON object")]
 
@@ -85,14 +87,18 @@ def simulate(
             "finished": finished.as_dict(),
             "actions_per_hour": per_loader,
             "destroyed": sum(r.destroyed for r in results) / episodes,
-            "invalid_per_episode": [sum(r.invalid[i] for r in results) / episodes for i in range(line.n_loaders)],
+            "invalid_per_episode": [
+                sum(r.invalid[i] for r in results) / episodes for i in range(line.n_loaders)
+            ],
             "blocked_seconds_per_episode": [
                 sum(r.blocked_time[i] for r in results) / episodes for i in range(line.n_loaders)
             ],
         }
         typer.echo(json.dumps(out))
         return
-    typer.echo(f"policy {policy.value}, {episodes} episode(s) of {hours:g} h, seeds {seed}..{seed + episodes - 1}")
+    typer.echo(
+        f"policy {policy.value}, {episodes} episode(s) of {hours:g} h, seeds {seed}..{seed + episodes - 1}"
+    )
     typer.echo(f"throughput/h   {tput}")
     typer.echo(f"finished parts {finished}")
     for i, a in enumerate(per_loader):

@@ -35,7 +35,9 @@ def validate_section(model: type[M], data: dict[str, Any], section: str, origin:
         raise ConfigError(format_validation_error(exc, section, origin)) from exc
 
 
-def load_raw(preset: str | None = None, config: str | Path | None = None) -> tuple[dict[str, Any], str]:
+def load_raw(
+    preset: str | None = None, config: str | Path | None = None
+) -> tuple[dict[str, Any], str]:
     """The raw mapping of a preset or config file (exactly one, or the default preset)."""
     if preset is not None and config is not None:
         raise ConfigError("give either --preset or --config, not both")

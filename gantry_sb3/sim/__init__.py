@@ -1,7 +1,7 @@
 """The production-line simulator. Knows nothing of Gymnasium or Stable-Baselines3."""
 
 from gantry_sb3.sim.config import FailureConfig, LineConfig, LoaderConfig
-from gantry_sb3.sim.controllers import FifoController, RandomController
+from gantry_sb3.sim.controllers import FifoController, HeuristicController, RandomController
 from gantry_sb3.sim.line import (
     ActionSpace,
     Completion,
@@ -20,6 +20,7 @@ __all__ = [
     "Controller",
     "FailureConfig",
     "FifoController",
+    "HeuristicController",
     "Kind",
     "Line",
     "LineConfig",

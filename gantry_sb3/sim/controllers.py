@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from gantry_sb3.sim.line import EMPTY, FINISHED, Line
+from gantry_sb3.sim.line import EMPTY, FINISHED, PROCESSING, Kind, Line
 
 
 class FifoController:
@@ -60,6 +60,13 @@ class FifoController:
         self._ensure(line)
         acts = line.actions
         pos = line.loader_pos(i)
+        done = line.completion[i]
+        if done.blocked and done.kind == Kind.DRIVE and line.is_blocking(i):
+            # Our drive ended in a head-on deadlock (see the line's deadlock rule): back off,
+            # or both loaders would keep pushing against each other.
+            way = self._give_way(line, i, pos)
+            if way != acts.wait:
+                return way
         g = line.gripper(i)
         if g >= 0:
             self._src[i] = -1
@@ -80,14 +87,17 @@ class FifoController:
             src = self._src[i] = -1
         if src < 0:
             self._dst[i] = -1
-            src, dst = self._oldest_job(line, i, pos)
+            src, dst = self._choose_job(line, i, pos)
             if src < 0:
                 return self._idle(line, i, pos)
             self._src[i], self._dst[i] = src, dst
         return acts.load if pos == src else src
 
+    def _idle(self, line: Line, i: int, pos: int) -> int:
+        return self._give_way(line, i, pos)
+
     @staticmethod
-    def _idle(line: Line, i: int, pos: int) -> int:
+    def _give_way(line: Line, i: int, pos: int) -> int:
         lo, hi = line.areas[i]
         for j, away in ((i - 1, pos + 1), (i + 1, pos - 1)):
             if 0 <= j < line.n_loaders and line.blocked_by(j) == i and lo <= away <= hi:
@@ -100,22 +110,36 @@ class FifoController:
             return line.ci_count > 0
         return line.machine[s] == FINISHED
 
-    def _oldest_job(self, line: Line, i: int, pos: int) -> tuple[int, int]:
+    def _jobs(self, line: Line, i: int) -> list[tuple[int, int, float]]:
+        """(source, destination, ready since) of every job loader i can carry out now."""
         lo, hi = line.areas[i]
-        best_src, best_dst, best_t = -1, -1, 1e18
+        # Only sources between the neighbours: a job behind a neighbour would make the two
+        # loaders cross, which the track does not allow (they would push against each other).
+        if i > 0:
+            lo = max(lo, line.claim(i - 1)[1] + 1)
+        if i < line.n_loaders - 1:
+            hi = min(hi, line.claim(i + 1)[0] - 1)
         others = [s for j, s in enumerate(self._src) if j != i]
+        jobs = []
         if lo == 0 and line.ci_count > 0 and 0 not in others:
             dst = self._free_destination(line, i, 0, 0)
             if dst >= 0:
-                best_src, best_dst, best_t = 0, dst, line.ci_head_since
+                jobs.append((0, dst, line.ci_head_since))
         machine = line.machine
-        ready = line.ready_since
         for s in range(max(lo, 1), min(hi, line.n_stations - 2) + 1):
-            if machine[s] == FINISHED and ready[s] < best_t and s not in others:
+            if machine[s] == FINISHED and s not in others:
                 dst = self._free_destination(line, i, line.station_step[s] + 1, s)
                 if dst >= 0:
-                    best_src, best_dst, best_t = s, dst, ready[s]
-        return best_src, best_dst
+                    jobs.append((s, dst, line.ready_since[s]))
+        return jobs
+
+    def _choose_job(self, line: Line, i: int, pos: int) -> tuple[int, int]:
+        """The oldest job."""
+        jobs = self._jobs(line, i)
+        if not jobs:
+            return -1, -1
+        src, dst, _t = min(jobs, key=lambda j: j[2])
+        return src, dst
 
 
 class RandomController:
@@ -130,3 +154,35 @@ class RandomController:
     def decide(self, line: Line, i: int) -> int:
         valid = [a for a in range(line.actions.n) if line.is_valid(i, a)]
         return valid[int(self._rng.integers(len(valid)))]
+
+
+class HeuristicController(FifoController):
+    """What a plant engineer adds to FIFO: be where the next job will be.
+
+    Rules, on top of FIFO's job order, reservations and work areas:
+      * With nothing to do, a loader gives way if a neighbour is blocked by it; otherwise it
+        drives to the machine of its area that will finish next (and whose workpiece it could
+        carry on) and waits there, so the load starts the moment processing ends.
+      * Everything else is FIFO: oldest job first, nearest free destination.
+    We tried "most downstream job first" (with nearest-source tie-break) as well: on these lines
+    it loses to plain FIFO order (it starves Conveyor_In), so it is not used.
+    """
+
+    def _idle(self, line: Line, i: int, pos: int) -> int:
+        way = self._give_way(line, i, pos)
+        if way != line.actions.wait:
+            return way
+        lo, hi = line.areas[i]
+        others = [s for j, s in enumerate(self._src) if j != i]
+        best, best_t = -1, 1e18
+        for s in range(max(lo, 1), min(hi, line.n_stations - 2) + 1):
+            if line.machine[s] != PROCESSING or s in others:
+                continue
+            nxt = line.station_step[s] + 1
+            if self._free_destination(line, i, nxt, s) < 0 and nxt != line.n_steps:
+                continue
+            if line.finish_at[s] < best_t:
+                best, best_t = s, line.finish_at[s]
+        if best < 0 or best == pos:
+            return line.actions.wait
+        return best

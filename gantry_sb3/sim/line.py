@@ -290,6 +290,7 @@ class Line:
         self._machine_wp = [-1] * n
         self._machine_token = [0] * n
         self.ready_since: list[float] = [0.0] * n  # when a machine's workpiece finished
+        self.finish_at: list[float] = [0.0] * n  # planned end of processing (failures aside)
         self._ttf = [math.inf] * n  # remaining processing time until the next failure
         if cfg.failures.enabled:
             for s in range(1, n - 1):
@@ -598,6 +599,7 @@ class Line:
         self.machine[s] = PROCESSING
         self._machine_token[s] += 1
         tok = self._machine_token[s]
+        self.finish_at[s] = self.time + p
         ttf = self._ttf[s]
         if ttf < p:  # fails after ttf seconds of processing
             self._ttf[s] = math.inf
