@@ -105,6 +105,30 @@ def simulate(
         typer.echo(f"loader {i + 1}: {a:.0f} actions/h")
 
 
+@app.command()
+def bound(
+    preset: PresetOpt = None,
+    config: ConfigOpt = None,
+    hours: Annotated[float, typer.Option(min=0.001, help="episode length the bound is for")] = 2.0,
+    json_out: JsonOpt = False,
+) -> None:
+    """Upper bound on a line's throughput (arrivals, machines, loaders); see gantry_sb3.bound."""
+    from gantry_sb3.bound import throughput_bound
+    from gantry_sb3.config import load_line_config
+
+    try:
+        cfg = load_line_config(preset, config)
+    except ConfigError as exc:
+        fail(str(exc))
+    b = throughput_bound(cfg, hours * 3600.0)
+    if json_out:
+        typer.echo(json.dumps(b.as_dict()))
+        return
+    typer.echo(f"upper bound: {b.per_hour:.1f} parts/h over {hours:g} h (binding: {b.binding})")
+    for name, v in b.limits.items():
+        typer.echo(f"  {name:32s} {v:8.1f} /h")
+
+
 def main() -> None:  # pragma: no cover - console entry
     try:
         app()
