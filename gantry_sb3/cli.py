@@ -129,6 +129,131 @@ def bound(
         typer.echo(f"  {name:32s} {v:8.1f} /h")
 
 
+AGENT_PRESETS = {1: "sarl-1-loader", 2: "exp2-restricted", 3: "three-loaders-4x2"}
+
+
+class Mode(str, Enum):
+    threaded = "threaded"
+    alternating = "alternating"
+
+
+class Algo(str, Enum):
+    dqn = "dqn"
+    maskable_ppo = "maskable-ppo"
+    sb3_dqn = "sb3-dqn"
+
+
+@app.command()
+def train(
+    agents: Annotated[
+        int | None, typer.Option(min=1, help="loaders; picks the default line for 1, 2 or 3")
+    ] = None,
+    preset: PresetOpt = None,
+    config: ConfigOpt = None,
+    mode: Annotated[Mode | None, typer.Option(help="threaded (study) or alternating")] = None,
+    episodes: Annotated[int | None, typer.Option(min=1, help="training episodes")] = None,
+    budget: Annotated[
+        float | None,
+        typer.Option(min=0.0001, help="scale the config's episode count (e.g. 0.1 for a quick run)"),
+    ] = None,
+    episode_minutes: Annotated[float | None, typer.Option(min=0.01)] = None,
+    seed: int | None = None,
+    run_dir: Annotated[Path | None, typer.Option(help="default: runs/<preset>-<mode>-s<seed>")] = None,
+    sarl: Annotated[bool, typer.Option("--sarl", help="single-agent reference on the global view")] = False,
+    algo: Annotated[Algo | None, typer.Option(help="learner of every agent")] = None,
+    save_replay: Annotated[bool, typer.Option("--save-replay", help="also checkpoint replay buffers")] = False,
+    resume: Annotated[Path | None, typer.Option(help="continue a stopped run from its checkpoint")] = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="replace an existing run directory")] = False,
+    progress: Annotated[bool, typer.Option(help="show a progress bar")] = True,
+) -> None:
+    """Train one model per loader (independent learners) and write a run directory."""
+    from gantry_sb3.learning.config import load_run_config, run_config_from_file
+    from gantry_sb3.learning.rundir import RunDirectory
+
+    try:
+        if resume is not None:
+            if preset or config or agents or sarl or algo or mode:
+                fail("--resume takes the run's own config; drop the other options")
+            run = RunDirectory(resume)
+            cfg = run_config_from_file(run.config_path)
+            state = run.read_state()
+            if episodes is not None:
+                cfg = cfg.model_copy(update={"training": cfg.training.model_copy(update={"episodes": episodes})})
+            if not state.get("interrupted", True) and state.get("episode", 0) >= cfg.training.episodes:
+                fail(f"{resume} is complete ({state['episode']} episodes); raise --episodes to go on")
+        else:
+            if agents is not None and preset is None and config is None:
+                if agents not in AGENT_PRESETS:
+                    fail(f"no default line for {agents} loaders; give --preset or --config")
+                preset = AGENT_PRESETS[agents]
+            overrides: dict[str, dict[str, object]] = {"training": {}, "env": {}, "agent": {}}
+            if mode is not None:
+                overrides["training"]["mode"] = mode.value
+            if seed is not None:
+                overrides["training"]["seed"] = seed
+            if sarl:
+                overrides["training"]["sarl"] = True
+            if save_replay:
+                overrides["training"]["save_replay"] = True
+            if episode_minutes is not None:
+                overrides["env"]["episode_minutes"] = episode_minutes
+            if algo is not None:
+                overrides["agent"]["algo"] = algo.value
+            cfg = load_run_config(preset, config, overrides)
+            if agents is not None and len(cfg.line.loaders) != agents:
+                fail(f"--agents {agents} but the line has {len(cfg.line.loaders)} loaders")
+            n_episodes = episodes if episodes is not None else cfg.training.episodes
+            if budget is not None:
+                n_episodes = max(1, round(n_episodes * budget))
+                typer.echo(f"budget {budget:g}: {n_episodes} episodes instead of {cfg.training.episodes}")
+            cfg = cfg.model_copy(update={"training": cfg.training.model_copy(update={"episodes": n_episodes})})
+            if run_dir is None:
+                name = preset or (config.stem if config else "run")
+                kind = "sarl" if cfg.training.sarl else cfg.training.mode
+                run_dir = Path("runs") / f"{name}-{kind}-s{cfg.training.seed}"
+            run = RunDirectory(run_dir)
+            run.create(overwrite=overwrite)
+    except ConfigError as exc:
+        fail(str(exc))
+    _train(cfg, run, resume=resume is not None, progress=progress)
+
+
+def _train(cfg: object, run: object, resume: bool, progress: bool) -> None:
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from gantry_sb3.learning.trainer import Trainer, TrainingError, TrainingInterrupted
+
+    t = cfg.training  # type: ignore[attr-defined]
+    what = "single agent (global view)" if t.sarl else f"{len(cfg.line.loaders)} agents, {t.mode}"  # type: ignore[attr-defined]
+    typer.echo(f"training {what}, {cfg.agent.algo}, {t.episodes} episodes of {cfg.env.episode_minutes:g} min -> {run.root}")  # type: ignore[attr-defined]
+    bar = Progress(
+        TextColumn("episode"),
+        MofNCompleteColumn(),
+        BarColumn(),
+        TextColumn("{task.fields[info]}"),
+        TimeElapsedColumn(),
+        disable=not progress,
+    )
+    task = bar.add_task("train", total=t.episodes, info="")
+
+    def on_episode(e: int, row: dict[str, object]) -> None:
+        bar.update(task, completed=e, info=f"{row['throughput_per_hour']:.0f}/h  ε {row['epsilon']:.3f}")
+
+    trainer = Trainer(cfg, run, resume=resume, on_episode=on_episode)  # type: ignore[arg-type]
+    try:
+        with bar:
+            bar.update(task, completed=trainer.start_episode)
+            rec = trainer.run()
+    except TrainingInterrupted as exc:
+        typer.echo(f"interrupted: {exc}", err=True)
+        raise typer.Exit(130) from None
+    except TrainingError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1) from None
+    best = f"best moving average {rec.best_score:.1f}/h at episode {rec.best_episode}" if rec.best_episode > 0 else "no best (too few episodes)"
+    typer.echo(f"done: {rec.episode} episodes in {rec.wall_seconds:.0f} s; {best}; models in {run.root}")  # type: ignore[attr-defined]
+
+
 def main() -> None:  # pragma: no cover - console entry
     try:
         app()

@@ -1,0 +1,1 @@
+"""Independent learning of one model per loader: threaded or alternating."""

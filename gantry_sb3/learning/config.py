@@ -1,0 +1,110 @@
+"""Agent and training settings, and the resolved run configuration saved with every run."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, NonNegativeInt, PositiveFloat, PositiveInt
+
+from gantry_sb3.config import load_raw, validate_section
+from gantry_sb3.presets import ConfigError
+from gantry_sb3.sim.config import LineConfig
+from gantry_sb3.wrappers.config import EnvConfig
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class AgentConfig(_Strict):
+    """The learner of each loader. Defaults are the study's."""
+
+    algo: Literal["dqn", "maskable-ppo", "sb3-dqn"] = Field(
+        default="dqn",
+        description="dqn: gantry-sb3's MaskedDQN; maskable-ppo: sb3-contrib MaskablePPO; "
+        "sb3-dqn: plain SB3 DQN (no penalty, no duration discount)",
+    )
+    learning_rate: PositiveFloat = 1e-3
+    gamma: float = Field(default=0.99, gt=0, le=1)
+    batch_size: PositiveInt = 64
+    buffer_size: PositiveInt = 100_000
+    learning_starts: NonNegativeInt = 10_000
+    net_arch: list[PositiveInt] = Field(default_factory=lambda: [32, 32, 32])
+    duration_discount: bool = True
+    epsilon_decay: float | None = Field(
+        default=0.99311, gt=0, lt=1, description="λ per episode; null: SB3's linear schedule"
+    )
+    epsilon_min: float = Field(default=0.001, ge=0, le=1)
+    exploration_fraction: float = Field(default=0.5, gt=0, le=1, description="linear schedule only")
+    gradient_step_prob: float | None = Field(
+        default=0.05, ge=0, le=1, description="study cadence; null: one step every train_freq steps"
+    )
+    train_freq: PositiveInt = 20
+    target_update_episodes: PositiveInt = 10
+    fast_inference: bool = True
+    ppo_learning_rate: PositiveFloat = 3e-4
+    ppo_n_steps: PositiveInt = 1024
+    ppo_batch_size: PositiveInt = 64
+
+
+class TrainingConfig(_Strict):
+    mode: Literal["threaded", "alternating"] = "threaded"
+    episodes: PositiveInt = 300
+    alternate_episodes: PositiveInt = Field(
+        default=10, description="alternating mode: episodes each agent learns per turn (K)"
+    )
+    co_player_epsilon: bool = Field(
+        default=False, description="alternating mode: co-players act with ε instead of greedily"
+    )
+    seed: int = 0
+    best_window: PositiveInt = 10
+    best_tie_break_actions: bool = Field(
+        default=False, description="among equal best moving averages, prefer fewer actions"
+    )
+    checkpoint_every: PositiveInt = 50
+    save_replay: bool = False
+    sarl: bool = False
+
+
+class RunConfig(_Strict):
+    description: str = ""
+    line: LineConfig = LineConfig()
+    env: EnvConfig = EnvConfig()
+    agent: AgentConfig = AgentConfig()
+    training: TrainingConfig = TrainingConfig()
+
+    def to_yaml(self) -> str:
+        return yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False)
+
+
+def load_run_config(
+    preset: str | None = None,
+    config: str | Path | None = None,
+    overrides: dict[str, dict[str, Any]] | None = None,
+) -> RunConfig:
+    """Validate a preset or file, with per-section overrides (e.g. from the command line)."""
+    data, origin = load_raw(preset, config)
+    data = {k: dict(v) if isinstance(v, dict) else v for k, v in data.items()}
+    for section, values in (overrides or {}).items():
+        merged = dict(data.get(section) or {})
+        merged.update(values)
+        data[section] = merged
+    sections: dict[str, Any] = {"description": str(data.get("description", ""))}
+    for name, model in (
+        ("line", LineConfig),
+        ("env", EnvConfig),
+        ("agent", AgentConfig),
+        ("training", TrainingConfig),
+    ):
+        sections[name] = validate_section(model, data, name, origin)
+    return RunConfig(**sections)
+
+
+def run_config_from_file(path: str | Path) -> RunConfig:
+    """A run's saved config.yaml."""
+    try:
+        return load_run_config(config=path)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from exc

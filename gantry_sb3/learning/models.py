@@ -1,0 +1,99 @@
+"""Building (and loading) each agent's model for the chosen algorithm."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from stable_baselines3 import DQN
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.vec_env import VecEnv
+
+from gantry_sb3.dqn import MaskedDQN
+from gantry_sb3.learning.config import AgentConfig
+
+# Plain DQN has no episode-based target sync: steps between syncs, about ten episodes' worth.
+SB3_DQN_TARGET_UPDATE_STEPS = 5_000
+
+
+def algo_class(algo: str) -> type[BaseAlgorithm]:
+    if algo == "dqn":
+        return MaskedDQN
+    if algo == "sb3-dqn":
+        return DQN
+    if algo == "maskable-ppo":
+        from sb3_contrib import MaskablePPO
+
+        return MaskablePPO
+    raise ValueError(f"unknown algo {algo!r}")
+
+
+def build_model(
+    agent: AgentConfig,
+    env: VecEnv,
+    *,
+    penalty: float,
+    seed: int,
+    tensorboard_log: Path | None,
+    duration_discount: bool | None = None,
+) -> BaseAlgorithm:
+    """A fresh model for one agent; every hyperparameter comes from ``agent``."""
+    tb = str(tensorboard_log) if tensorboard_log is not None else None
+    policy_kwargs: dict[str, Any] = {"net_arch": list(agent.net_arch)}
+    common = {"seed": seed, "tensorboard_log": tb, "device": "cpu", "verbose": 0}
+    if agent.algo == "dqn":
+        study_cadence = agent.gradient_step_prob is not None
+        return MaskedDQN(
+            "MlpPolicy",
+            env,
+            learning_rate=agent.learning_rate,
+            buffer_size=agent.buffer_size,
+            learning_starts=agent.learning_starts,
+            batch_size=agent.batch_size,
+            gamma=agent.gamma,
+            train_freq=1 if study_cadence else agent.train_freq,
+            gradient_steps=1,
+            penalty=penalty,
+            duration_discount=agent.duration_discount if duration_discount is None else duration_discount,
+            gradient_step_prob=agent.gradient_step_prob,
+            target_update_episodes=agent.target_update_episodes,
+            exploration_decay=agent.epsilon_decay,
+            exploration_fraction=agent.exploration_fraction,
+            exploration_final_eps=agent.epsilon_min,
+            fast_inference=agent.fast_inference,
+            policy_kwargs=policy_kwargs,
+            **common,
+        )
+    if agent.algo == "sb3-dqn":
+        return DQN(
+            "MlpPolicy",
+            env,
+            learning_rate=agent.learning_rate,
+            buffer_size=agent.buffer_size,
+            learning_starts=agent.learning_starts,
+            batch_size=agent.batch_size,
+            gamma=agent.gamma,
+            train_freq=agent.train_freq,
+            gradient_steps=1,
+            target_update_interval=SB3_DQN_TARGET_UPDATE_STEPS,
+            exploration_fraction=agent.exploration_fraction,
+            exploration_final_eps=agent.epsilon_min,
+            policy_kwargs=policy_kwargs,
+            **common,
+        )
+    from sb3_contrib import MaskablePPO
+
+    return MaskablePPO(
+        "MlpPolicy",
+        env,
+        learning_rate=agent.ppo_learning_rate,
+        n_steps=agent.ppo_n_steps,
+        batch_size=agent.ppo_batch_size,
+        gamma=agent.gamma,
+        policy_kwargs=policy_kwargs,
+        **common,
+    )
+
+
+def load_model(algo: str, path: Path, env: VecEnv | None = None) -> BaseAlgorithm:
+    return algo_class(algo).load(path, env=env, device="cpu")

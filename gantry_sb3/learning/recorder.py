@@ -1,0 +1,257 @@
+"""Per-episode bookkeeping shared by both training modes.
+
+Each agent's :class:`AgentEpisodeCallback` reports its own side of an episode (loss, actions);
+when every learning agent has reported episode e, :class:`EpisodeRecorder` writes the metrics row,
+the line's TensorBoard curves, the progress bar, "best" models and checkpoints.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback
+
+from gantry_sb3.learning.rundir import MetricsWriter, RunDirectory, save_model_atomic
+from gantry_sb3.sim import LineStats
+
+
+@dataclass
+class _Pending:
+    stats: LineStats | None = None
+    losses: dict[int, float] = field(default_factory=dict)
+
+
+class EpisodeRecorder:
+    """Writes one metrics row per episode once all learning agents have reported it."""
+
+    def __init__(
+        self,
+        run: RunDirectory,
+        models: Sequence[BaseAlgorithm],
+        n_loaders: int,
+        *,
+        target_episodes: int,
+        start_episode: int = 0,
+        best_window: int = 10,
+        tie_break_actions: bool = False,
+        checkpoint_every: int = 50,
+        save_replay: bool = False,
+        best_state: dict[str, Any] | None = None,
+        epsilon: Callable[[], float] = lambda: float("nan"),
+        on_episode: Callable[[int, dict[str, Any]], None] | None = None,
+        tensorboard: bool = True,
+    ) -> None:
+        self.run = run
+        self.models = list(models)
+        self.n_loaders = n_loaders
+        self.target = target_episodes
+        self.episode = start_episode  # episodes completed and recorded
+        self.window = best_window
+        self.tie_break_actions = tie_break_actions
+        self.checkpoint_every = checkpoint_every
+        self.save_replay = save_replay
+        self.epsilon = epsilon
+        self.on_episode = on_episode
+        best = best_state or {}
+        self.best_score = float(best.get("best_score", -np.inf))
+        self.best_actions = float(best.get("best_actions", np.inf))
+        self.best_episode = int(best.get("best_episode", -1))
+        self.recent: deque[tuple[float, float]] = deque(best.get("recent", []), maxlen=best_window)
+        self.stop_requested = False
+        self._expected: set[int] = set(range(len(self.models)))
+        self._pending: dict[int, _Pending] = {}
+        self._lock = threading.Lock()
+        self._start = time.perf_counter()
+        self._wall_offset = float(best.get("wall_seconds", 0.0))
+        self.metrics = MetricsWriter(run.metrics_path, n_loaders, resume_episode=start_episode)
+        self._tb = None
+        if tensorboard:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self._tb = SummaryWriter(str(run.tensorboard / "line"))
+
+    def expect(self, agents: set[int]) -> None:
+        """Which agents report the coming episodes (alternating mode: only the learner)."""
+        self._expected = set(agents)
+
+    @property
+    def done(self) -> bool:
+        return self.episode >= self.target
+
+    @property
+    def wall_seconds(self) -> float:
+        return self._wall_offset + time.perf_counter() - self._start
+
+    def report(self, agent: int, episode: int, stats: LineStats | None, loss: float) -> None:
+        """Agent ``agent`` saw the end of its ``episode``-th episode (0-based, of this run)."""
+        with self._lock:
+            p = self._pending.setdefault(episode, _Pending())
+            if stats is not None and p.stats is None:
+                p.stats = stats
+            p.losses[agent] = loss
+            while self.episode in self._pending:
+                q = self._pending[self.episode]
+                if q.stats is None or not self._expected <= set(q.losses):
+                    break
+                del self._pending[self.episode]
+                self._record(q)
+
+    def _record(self, p: _Pending) -> None:
+        assert p.stats is not None
+        st = p.stats
+        e = self.episode + 1
+        hours = st.sim_time / 3600.0 if st.sim_time else 1.0
+        row: dict[str, Any] = {
+            "episode": e,
+            "throughput_per_hour": round(st.throughput_per_hour, 4),
+            "finished": st.finished,
+            "destroyed": st.destroyed,
+            "epsilon": round(self.epsilon(), 6),
+            "wall_seconds": round(self.wall_seconds, 2),
+        }
+        actions_total = 0.0
+        for i in range(self.n_loaders):
+            n_act = sum(st.actions[i].values())
+            actions_total += n_act / hours
+            row[f"actions_{i}"] = n_act
+            row[f"blocked_seconds_{i}"] = round(st.blocked_time[i], 3)
+            row[f"invalid_{i}"] = st.invalid[i]
+            loss = p.losses.get(i, float("nan"))
+            row[f"loss_{i}"] = "" if np.isnan(loss) else round(loss, 6)
+        self.metrics.write(row)
+        if self._tb is not None:
+            tb = self._tb
+            tb.add_scalar("line/throughput_per_hour", st.throughput_per_hour, e)
+            tb.add_scalar("line/finished", st.finished, e)
+            tb.add_scalar("line/epsilon", row["epsilon"], e)
+            for i in range(self.n_loaders):
+                tb.add_scalar(f"line/actions_per_hour/loader_{i}", sum(st.actions[i].values()) / hours, e)
+                tb.add_scalar(f"line/blocked_seconds/loader_{i}", st.blocked_time[i], e)
+            tb.flush()
+        self.episode = e
+        self.recent.append((st.throughput_per_hour, actions_total))
+        self._maybe_save_best(e)
+        if e % self.checkpoint_every == 0 and not self.done:
+            self.checkpoint()
+        if self.on_episode is not None:
+            self.on_episode(e, row)
+        if self.done:
+            self.stop_requested = True
+
+    def _maybe_save_best(self, e: int) -> None:
+        if len(self.recent) < min(self.window, self.target):
+            return
+        score = float(np.mean([t for t, _ in self.recent]))
+        actions = float(np.mean([a for _, a in self.recent]))
+        better = score > self.best_score or (
+            self.tie_break_actions and score == self.best_score and actions < self.best_actions
+        )
+        if better:
+            self.best_score, self.best_actions, self.best_episode = score, actions, e
+            for i, model in enumerate(self.models):
+                save_model_atomic(model, self.run.model_path(i, "best"))
+
+    def state(self) -> dict[str, Any]:
+        return {
+            "episode": self.episode,
+            "epsilon": self.epsilon(),
+            "best_score": self.best_score if np.isfinite(self.best_score) else None,
+            "best_actions": self.best_actions if np.isfinite(self.best_actions) else None,
+            "best_episode": self.best_episode,
+            "recent": list(self.recent),
+            "wall_seconds": self.wall_seconds,
+            "num_timesteps": [int(m.num_timesteps) for m in self.models],
+        }
+
+    def checkpoint(self, extra: dict[str, Any] | None = None) -> None:
+        """Models (and replay buffers), then state.json last: a checkpoint is complete or absent."""
+        for i, model in enumerate(self.models):
+            save_model_atomic(model, self.run.model_path(i, "checkpoint"))
+            if self.save_replay and hasattr(model, "save_replay_buffer"):
+                path = self.run.replay_path(i)
+                tmp = path.with_name(f".{path.stem}.tmp.pkl")
+                model.save_replay_buffer(tmp)
+                tmp.replace(path)
+        state = self.state()
+        state["save_replay"] = self.save_replay
+        state.update(extra or {})
+        state = {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in state.items()}
+        self.run.write_state(state)
+
+    def save_final(self) -> None:
+        for i, model in enumerate(self.models):
+            save_model_atomic(model, self.run.model_path(i, "final"))
+        if self.best_episode < 0:  # too few episodes for a moving average: best = final
+            for i, model in enumerate(self.models):
+                save_model_atomic(model, self.run.model_path(i, "best"))
+
+    def close(self) -> None:
+        self.metrics.close()
+        if self._tb is not None:
+            self._tb.close()
+
+
+class AgentEpisodeCallback(BaseCallback):
+    """Reports an agent's episodes to the recorder; stops ``learn`` when training is over.
+
+    Also logs per-agent curves to the model's own logger (its TensorBoard run): episode reward
+    and the frequency of each action.
+    """
+
+    def __init__(
+        self,
+        agent: int,
+        recorder: EpisodeRecorder,
+        action_names: Sequence[str],
+        first_episode: int = 0,
+        should_stop: Callable[[], bool] | None = None,
+    ) -> None:
+        super().__init__()
+        self.agent = agent
+        self.recorder = recorder
+        self.action_names = list(action_names)
+        self.episode = first_episode
+        self.should_stop = should_stop or (lambda: False)
+        self._counts = np.zeros(len(self.action_names), dtype=np.int64)
+        self._reward = 0.0
+        self._losses: list[float] = []
+        self._n_updates = -1
+
+    def _on_step(self) -> bool:
+        loc = self.locals
+        actions = loc.get("actions")
+        if actions is not None:
+            a = int(np.asarray(actions).reshape(-1)[0])
+            if 0 <= a < len(self._counts):
+                self._counts[a] += 1
+        rewards = loc.get("rewards")
+        if rewards is not None:
+            self._reward += float(np.asarray(rewards).reshape(-1)[0])
+        n_updates = getattr(self.model, "_n_updates", 0)
+        if n_updates != self._n_updates:
+            if self._n_updates >= 0:
+                loss = self.model.logger.name_to_value.get("train/loss")
+                if loss is not None:
+                    self._losses.append(float(loss))
+            self._n_updates = n_updates
+        dones = loc.get("dones")
+        if dones is not None and bool(np.asarray(dones).reshape(-1)[0]):
+            info = loc["infos"][0]
+            total = max(int(self._counts.sum()), 1)
+            for name, c in zip(self.action_names, self._counts, strict=True):
+                self.logger.record(f"actions/{name}", float(c) / total)
+            self.logger.record("rollout/episode_reward", self._reward)
+            loss = float(np.mean(self._losses)) if self._losses else float("nan")
+            self.recorder.report(self.agent, self.episode, info.get("episode_stats"), loss)
+            self.episode += 1
+            self._counts[:] = 0
+            self._reward = 0.0
+            self._losses.clear()
+        return not (self.recorder.stop_requested or self.should_stop())

@@ -1,0 +1,292 @@
+"""Independent learning: one model per loader, threaded or alternating.
+
+threaded (the study's setting)
+    Every agent runs its own, unmodified SB3 ``learn()`` in its own thread, on its own
+    :class:`~gantry_sb3.wrappers.AgentView`. The views share one line and hand the turn to
+    whichever loader requests next, so exactly one thread runs at a time and a fixed seed gives
+    the same learning curves on every run. ε is shared by all agents.
+alternating
+    One thread. Each agent has its own line on which the other loaders are played by the other
+    agents' current models; the agents take turns learning K episodes each.
+
+Both write the same run directory (see :mod:`gantry_sb3.learning.rundir`).
+"""
+
+from __future__ import annotations
+
+import threading
+import traceback
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from gantry_sb3.learning.config import RunConfig
+from gantry_sb3.learning.models import build_model, load_model
+from gantry_sb3.learning.recorder import AgentEpisodeCallback, EpisodeRecorder
+from gantry_sb3.learning.rundir import RunDirectory, atomic_write_text
+from gantry_sb3.wrappers import AgentView, GlobalView, ModelCoPlayer, SharedLine
+
+# learn() runs until the episode budget stops it through the callback.
+_UNBOUNDED_STEPS = 10**12
+
+
+class TrainingError(RuntimeError):
+    """An agent's thread failed; the message carries its traceback."""
+
+
+class TrainingInterrupted(KeyboardInterrupt):
+    """Ctrl-C: the run was checkpointed and can be resumed."""
+
+
+@dataclass
+class Agents:
+    models: list[BaseAlgorithm]
+    envs: list[DummyVecEnv]
+    action_names: list[list[str]]
+    n_loaders: int
+
+
+def _vec(env: Any) -> DummyVecEnv:
+    return DummyVecEnv([lambda: Monitor(env)])
+
+
+class Trainer:
+    """Trains the agents of one run; ``run()`` returns when the budget is spent."""
+
+    def __init__(
+        self,
+        cfg: RunConfig,
+        run: RunDirectory,
+        *,
+        resume: bool = False,
+        on_episode: Callable[[int, dict[str, Any]], None] | None = None,
+        fault: Callable[[int, int], None] | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self.run_dir = run
+        self.resume = resume
+        self.on_episode = on_episode
+        self.fault = fault  # test hook: called as fault(agent, step) in the agents' callbacks
+        self._stop = threading.Event()
+        self.state: dict[str, Any] = run.read_state() if resume else {}
+        self.start_episode = int(self.state.get("episode", 0))
+        if not resume:
+            atomic_write_text(run.config_path, cfg.to_yaml())
+
+    # ---- building ---------------------------------------------------------------------------
+    def _model(self, i: int, env: DummyVecEnv, **kw: Any) -> BaseAlgorithm:
+        cfg = self.cfg
+        if self.resume:
+            model = load_model(cfg.agent.algo, self.run_dir.model_path(i, "checkpoint"), env=env)
+            replay = self.run_dir.replay_path(i)
+            if replay.is_file() and hasattr(model, "load_replay_buffer"):
+                model.load_replay_buffer(replay)
+            return model
+        return build_model(
+            cfg.agent,
+            env,
+            penalty=cfg.env.penalty,
+            seed=cfg.training.seed + i,
+            tensorboard_log=self.run_dir.tensorboard,
+            **kw,
+        )
+
+    def _line_seed(self) -> int:
+        # A resumed run continues with fresh episode seeds, still fixed by the run's seed.
+        return self.cfg.training.seed + 1_000_003 * self.start_episode
+
+    def _share_epsilon(self, models: list[BaseAlgorithm], all_drive: bool = False) -> None:
+        """One ε for all agents, as in the study; in alternating mode each learner drives it."""
+        from gantry_sb3.dqn import MaskedDQN
+
+        dqn = [m for m in models if isinstance(m, MaskedDQN)]
+        if len(dqn) > 1:
+            dqn[0].share_exploration(*dqn[1:])
+            if all_drive:
+                for m in dqn:
+                    m.drive_exploration = True
+        if self.resume and dqn and self.state.get("epsilon") is not None:
+            dqn[0].exploration_rate = float(self.state["epsilon"])
+
+    def _epsilon(self, models: list[BaseAlgorithm]) -> Callable[[], float]:
+        return lambda: float(getattr(models[0], "exploration_rate", float("nan")))
+
+    def _recorder(self, models: list[BaseAlgorithm], n_loaders: int) -> EpisodeRecorder:
+        t = self.cfg.training
+        return EpisodeRecorder(
+            self.run_dir,
+            models,
+            n_loaders,
+            target_episodes=t.episodes,
+            start_episode=self.start_episode,
+            best_window=t.best_window,
+            tie_break_actions=t.best_tie_break_actions,
+            checkpoint_every=t.checkpoint_every,
+            save_replay=t.save_replay,
+            best_state=self.state,
+            epsilon=self._epsilon(models),
+            on_episode=self.on_episode,
+        )
+
+    def _callback(self, i: int, recorder: EpisodeRecorder, names: list[str]) -> AgentEpisodeCallback:
+        fault = self.fault
+
+        class _Cb(AgentEpisodeCallback):
+            def _on_step(self) -> bool:
+                if fault is not None:
+                    fault(self.agent, self.num_timesteps)
+                return super()._on_step()
+
+        return _Cb(i, recorder, names, first_episode=self.start_episode, should_stop=self._stop.is_set)
+
+    # ---- running ----------------------------------------------------------------------------
+    def request_stop(self) -> None:
+        """Stop at the next decision of every agent (Ctrl-C)."""
+        self._stop.set()
+
+    def run(self) -> EpisodeRecorder:
+        torch.set_num_threads(1)  # tiny networks: threads only add contention
+        t = self.cfg.training
+        if t.sarl:
+            return self._run_single(GlobalView, sarl=True)
+        if t.mode == "threaded":
+            return self._run_threaded()
+        return self._run_alternating()
+
+    def _learn(self, model: BaseAlgorithm, cb: AgentEpisodeCallback) -> None:
+        model.learn(
+            total_timesteps=_UNBOUNDED_STEPS,
+            callback=cb,
+            log_interval=1,
+            tb_log_name=f"agent_{cb.agent}",
+            reset_num_timesteps=not self.resume,
+        )
+
+    def _finish(self, recorder: EpisodeRecorder, interrupted: bool) -> EpisodeRecorder:
+        if interrupted or not recorder.done:
+            recorder.checkpoint({"interrupted": True})
+            recorder.close()
+            raise TrainingInterrupted(
+                f"stopped after episode {recorder.episode}; resume with "
+                f"`gantry-sb3 train --resume {self.run_dir.root}`"
+            )
+        recorder.checkpoint({"interrupted": False})
+        recorder.save_final()
+        recorder.close()
+        return recorder
+
+    def _run_single(self, view_cls: type, sarl: bool) -> EpisodeRecorder:
+        cfg = self.cfg
+        view = view_cls(cfg.line, cfg.env, seed=self._line_seed())
+        env = _vec(view)
+        model = self._model(0, env, duration_discount=False if sarl else None)
+        recorder = self._recorder([model], view.n_loaders)
+        cb = self._callback(0, recorder, view.action_names)
+        try:
+            self._learn(model, cb)
+        except KeyboardInterrupt:
+            return self._finish(recorder, interrupted=True)
+        return self._finish(recorder, interrupted=self._stop.is_set() and not recorder.done)
+
+    def _run_threaded(self) -> EpisodeRecorder:
+        cfg = self.cfg
+        n = len(cfg.line.loaders)
+        shared = SharedLine(cfg.line, cfg.env, seed=self._line_seed())
+        views = [AgentView(shared, i) for i in range(n)]
+        envs = [_vec(v) for v in views]
+        models = [self._model(i, envs[i]) for i in range(n)]
+        self._share_epsilon(models)
+        recorder = self._recorder(models, n)
+        errors: list[tuple[int, BaseException, str]] = []
+
+        def on_episode(e: int, row: dict[str, Any]) -> None:
+            if recorder.done:
+                shared.close()  # wake every view still waiting for its turn
+            if self.on_episode is not None:
+                self.on_episode(e, row)
+
+        recorder.on_episode = on_episode
+
+        def work(i: int) -> None:
+            cb = self._callback(i, recorder, views[i].action_names)
+            try:
+                self._learn(models[i], cb)
+            except BaseException as exc:
+                if not shared.closed:
+                    errors.append((i, exc, traceback.format_exc()))
+                    shared.abort(exc)
+            finally:
+                if self._stop.is_set() or recorder.done:
+                    shared.close()
+
+        threads = [threading.Thread(target=work, args=(i,), name=f"agent_{i}", daemon=True) for i in range(n)]
+        for th in threads:
+            th.start()
+        interrupted = False
+        try:
+            while any(th.is_alive() for th in threads):
+                for th in threads:
+                    th.join(timeout=0.1)
+        except KeyboardInterrupt:
+            interrupted = True
+            self.request_stop()
+            shared.close()
+            for th in threads:
+                th.join()
+        if errors:
+            i, exc, tb = errors[0]
+            recorder.close()
+            raise TrainingError(f"agent {i} failed: {exc!r}\n{tb}") from exc
+        return self._finish(recorder, interrupted or self._stop.is_set())
+
+    def _run_alternating(self) -> EpisodeRecorder:
+        cfg = self.cfg
+        t = cfg.training
+        n = len(cfg.line.loaders)
+        # One line per agent: agent i's view, the other loaders played by the other models.
+        lines = [SharedLine(cfg.line, cfg.env, seed=self._line_seed()) for _ in range(n)]
+        views = [AgentView(lines[i], i) for i in range(n)]
+        envs = [_vec(v) for v in views]
+        models = [self._model(i, envs[i]) for i in range(n)]
+        self._share_epsilon(models, all_drive=True)
+        for i, line in enumerate(lines):
+            for j in range(n):
+                if j != i:
+                    player = ModelCoPlayer(models[j], j, cfg.env, deterministic=not t.co_player_epsilon)
+                    line.set_co_player(j, player)
+        recorder = self._recorder(models, n)
+        callbacks = [self._callback(i, recorder, views[i].action_names) for i in range(n)]
+        turn = int(self.state.get("turn", 0))
+        try:
+            while not recorder.done and not self._stop.is_set():
+                i = turn % n
+                recorder.expect({i})
+                end = min(recorder.episode + t.alternate_episodes, t.episodes)
+                cb = callbacks[i]
+                cb.episode = recorder.episode
+                stop_at = end
+
+                def stop(stop_at: int = stop_at) -> bool:
+                    return self._stop.is_set() or recorder.episode >= stop_at
+
+                cb.should_stop = stop
+                model = models[i]
+                model.learn(
+                    total_timesteps=_UNBOUNDED_STEPS,
+                    callback=cb,
+                    log_interval=1,
+                    tb_log_name=f"agent_{i}",
+                    reset_num_timesteps=False,
+                )
+                if recorder.episode >= end:
+                    turn += 1
+        except KeyboardInterrupt:
+            self.request_stop()
+        if not recorder.done:
+            recorder.checkpoint({"interrupted": True, "turn": turn})
+        return self._finish(recorder, self._stop.is_set() and not recorder.done)
