@@ -1,0 +1,3 @@
+from gantry_sb3.cli import main
+
+main()

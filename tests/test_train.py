@@ -1,0 +1,142 @@
+"""End-to-end training on tiny budgets: both modes, determinism, faults, Ctrl-C, resume."""
+
+from __future__ import annotations
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from gantry_sb3.learning.config import RunConfig, load_run_config
+from gantry_sb3.learning.models import load_model
+from gantry_sb3.learning.rundir import RunDirectory
+from gantry_sb3.learning.trainer import Trainer, TrainingError
+
+TINY = {
+    "env": {"episode_minutes": 2.0},
+    "agent": {"learning_starts": 100, "buffer_size": 5_000, "epsilon_decay": 0.9},
+    "training": {"episodes": 4, "checkpoint_every": 2, "best_window": 2},
+}
+
+
+def tiny(mode: str = "threaded", **training: object) -> RunConfig:
+    over = {k: dict(v) for k, v in TINY.items()}
+    over["training"].update({"mode": mode, **training})
+    return load_run_config("exp2-restricted", overrides=over)
+
+
+def train(cfg: RunConfig, root: Path) -> RunDirectory:
+    run = RunDirectory(root)
+    run.create()
+    Trainer(cfg, run).run()
+    return run
+
+
+def metric_rows(run: RunDirectory) -> list[dict[str, str]]:
+    with run.metrics_path.open() as f:
+        return [{k: v for k, v in r.items() if k != "wall_seconds"} for r in csv.DictReader(f)]
+
+
+@pytest.mark.parametrize("mode", ["threaded", "alternating"])
+def test_run_directory_is_complete(tmp_path: Path, mode: str) -> None:
+    run = train(tiny(mode), tmp_path / "run")
+    assert yaml.safe_load(run.config_path.read_text())["training"]["mode"] == mode
+    rows = metric_rows(run)
+    assert [int(r["episode"]) for r in rows] == [1, 2, 3, 4]
+    assert all(float(r["throughput_per_hour"]) >= 0 for r in rows)
+    assert all(int(r["actions_0"]) > 0 and int(r["actions_1"]) > 0 for r in rows)
+    for i in (0, 1):
+        for which in ("best", "final", "checkpoint"):
+            model = load_model("dqn", run.model_path(i, which))
+            assert model.observation_space.shape is not None
+    assert (run.tensorboard / "line").is_dir()
+    assert any(p.name.startswith("agent_0") for p in run.tensorboard.iterdir())
+    assert run.read_state()["episode"] == 4
+
+
+@pytest.mark.parametrize("mode", ["threaded", "alternating"])
+def test_same_seed_same_metrics(tmp_path: Path, mode: str) -> None:
+    a = metric_rows(train(tiny(mode), tmp_path / "a"))
+    b = metric_rows(train(tiny(mode), tmp_path / "b"))
+    assert a == b
+    c = metric_rows(train(tiny(mode, seed=1), tmp_path / "c"))
+    assert c != a
+
+
+def test_fault_in_one_thread_ends_the_run(tmp_path: Path) -> None:
+    def fault(agent: int, step: int) -> None:
+        if agent == 1 and step == 150:
+            raise ValueError("injected fault")
+
+    run = RunDirectory(tmp_path / "run")
+    run.create()
+    started = time.perf_counter()
+    with pytest.raises(TrainingError, match="agent 1 failed: ValueError\\('injected fault'\\)") as err:
+        Trainer(tiny(episodes=50), run, fault=fault).run()
+    assert "Traceback" in str(err.value)
+    assert time.perf_counter() - started < 60
+    assert not [t for t in threading.enumerate() if t.name.startswith("agent_")]
+
+
+def test_existing_run_is_not_overwritten(tmp_path: Path) -> None:
+    from gantry_sb3.presets import ConfigError
+
+    run = train(tiny(), tmp_path / "run")
+    with pytest.raises(ConfigError, match="exists"):
+        run.create()
+
+
+def _cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "gantry_sb3", *args]
+
+
+def test_sigint_saves_and_resume_continues(tmp_path: Path) -> None:
+    cfg_file = tmp_path / "tiny.yaml"
+    over = {k: dict(v) for k, v in TINY.items()}
+    over["training"].update({"episodes": 200, "checkpoint_every": 1})
+    base = yaml.safe_load(Path("gantry_sb3/presets/exp2-restricted.yaml").read_text())
+    base.update(over)
+    cfg_file.write_text(yaml.safe_dump(base))
+    root = tmp_path / "run"
+    proc = subprocess.Popen(
+        _cli("train", "-c", str(cfg_file), "--run-dir", str(root), "--no-progress", "--save-replay"),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    run = RunDirectory(root)
+    deadline = time.time() + 120
+    while time.time() < deadline:
+        if run.metrics_path.is_file() and len(run.metrics_path.read_text().splitlines()) >= 4:
+            break
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    _out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    state = run.read_state()
+    stopped_at = state["episode"]
+    assert state["interrupted"] and 3 <= stopped_at < 200
+    for i in (0, 1):
+        load_model("dqn", run.model_path(i, "checkpoint"))
+        assert run.replay_path(i).is_file()
+    assert not list(root.rglob(".*.tmp*"))
+    # Resume for two more episodes.
+    res = subprocess.run(
+        _cli("train", "--resume", str(root), "--episodes", str(stopped_at + 2), "--no-progress"),
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ},
+    )
+    assert res.returncode == 0, res.stderr
+    episodes = [int(r["episode"]) for r in metric_rows(run)]
+    assert episodes == list(range(1, stopped_at + 3))
+    assert run.read_state()["episode"] == stopped_at + 2
+    assert run.model_path(0, "final").is_file()
