@@ -56,7 +56,9 @@ class TrainingConfig(_Strict):
         default=10, description="alternating mode: episodes each agent learns per turn (K)"
     )
     co_player_epsilon: bool = Field(
-        default=False, description="alternating mode: co-players act with ε instead of greedily"
+        default=True,
+        description="alternating mode: co-players act with the shared ε (greedy if false; an "
+        "untrained greedy co-player may block the learner's loader for whole episodes)",
     )
     seed: int = 0
     best_window: PositiveInt = 10
