@@ -35,6 +35,7 @@ JsonOpt = Annotated[bool, typer.Option("--json", help="print one JSON object")]
 
 class Policy(str, Enum):
     fifo = "fifo"
+    heuristic = "heuristic"
     random = "random"
 
 
@@ -59,7 +60,7 @@ def simulate(
 ) -> None:
     """Run a hand-written controller on a line and report throughput."""
     from gantry_sb3.config import load_line_config
-    from gantry_sb3.sim import FifoController, Line, RandomController
+    from gantry_sb3.sim import FifoController, HeuristicController, Line, RandomController
     from gantry_sb3.stats import summarize
 
     try:
@@ -70,7 +71,11 @@ def simulate(
     results = []
     for ep in range(episodes):
         line.reset(seed + ep)
-        controller = FifoController() if policy is Policy.fifo else RandomController(seed + ep)
+        controller = {
+            Policy.fifo: FifoController,
+            Policy.heuristic: HeuristicController,
+            Policy.random: lambda: RandomController(seed + ep),  # noqa: B023 - built right here
+        }[policy]()
         results.append(line.run(controller, until=hours * 3600.0))
     tput = summarize([r.throughput_per_hour for r in results])
     finished = summarize([float(r.finished) for r in results])
@@ -154,16 +159,28 @@ def train(
     episodes: Annotated[int | None, typer.Option(min=1, help="training episodes")] = None,
     budget: Annotated[
         float | None,
-        typer.Option(min=0.0001, help="scale the config's episode count (e.g. 0.1 for a quick run)"),
+        typer.Option(
+            min=0.0001, help="scale the config's episode count (e.g. 0.1 for a quick run)"
+        ),
     ] = None,
     episode_minutes: Annotated[float | None, typer.Option(min=0.01)] = None,
     seed: int | None = None,
-    run_dir: Annotated[Path | None, typer.Option(help="default: runs/<preset>-<mode>-s<seed>")] = None,
-    sarl: Annotated[bool, typer.Option("--sarl", help="single-agent reference on the global view")] = False,
+    run_dir: Annotated[
+        Path | None, typer.Option(help="default: runs/<preset>-<mode>-s<seed>")
+    ] = None,
+    sarl: Annotated[
+        bool, typer.Option("--sarl", help="single-agent reference on the global view")
+    ] = False,
     algo: Annotated[Algo | None, typer.Option(help="learner of every agent")] = None,
-    save_replay: Annotated[bool, typer.Option("--save-replay", help="also checkpoint replay buffers")] = False,
-    resume: Annotated[Path | None, typer.Option(help="continue a stopped run from its checkpoint")] = None,
-    overwrite: Annotated[bool, typer.Option("--overwrite", help="replace an existing run directory")] = False,
+    save_replay: Annotated[
+        bool, typer.Option("--save-replay", help="also checkpoint replay buffers")
+    ] = False,
+    resume: Annotated[
+        Path | None, typer.Option(help="continue a stopped run from its checkpoint")
+    ] = None,
+    overwrite: Annotated[
+        bool, typer.Option("--overwrite", help="replace an existing run directory")
+    ] = False,
     progress: Annotated[bool, typer.Option(help="show a progress bar")] = True,
 ) -> None:
     """Train one model per loader (independent learners) and write a run directory."""
@@ -178,9 +195,16 @@ def train(
             cfg = run_config_from_file(run.config_path)
             state = run.read_state()
             if episodes is not None:
-                cfg = cfg.model_copy(update={"training": cfg.training.model_copy(update={"episodes": episodes})})
-            if not state.get("interrupted", True) and state.get("episode", 0) >= cfg.training.episodes:
-                fail(f"{resume} is complete ({state['episode']} episodes); raise --episodes to go on")
+                cfg = cfg.model_copy(
+                    update={"training": cfg.training.model_copy(update={"episodes": episodes})}
+                )
+            if (
+                not state.get("interrupted", True)
+                and state.get("episode", 0) >= cfg.training.episodes
+            ):
+                fail(
+                    f"{resume} is complete ({state['episode']} episodes); raise --episodes to go on"
+                )
         else:
             if agents is not None and preset is None and config is None:
                 if agents not in AGENT_PRESETS:
@@ -205,8 +229,12 @@ def train(
             n_episodes = episodes if episodes is not None else cfg.training.episodes
             if budget is not None:
                 n_episodes = max(1, round(n_episodes * budget))
-                typer.echo(f"budget {budget:g}: {n_episodes} episodes instead of {cfg.training.episodes}")
-            cfg = cfg.model_copy(update={"training": cfg.training.model_copy(update={"episodes": n_episodes})})
+                typer.echo(
+                    f"budget {budget:g}: {n_episodes} episodes instead of {cfg.training.episodes}"
+                )
+            cfg = cfg.model_copy(
+                update={"training": cfg.training.model_copy(update={"episodes": n_episodes})}
+            )
             if run_dir is None:
                 name = preset or (config.stem if config else "run")
                 kind = "sarl" if cfg.training.sarl else cfg.training.mode
@@ -225,7 +253,9 @@ def _train(cfg: object, run: object, resume: bool, progress: bool) -> None:
 
     t = cfg.training  # type: ignore[attr-defined]
     what = "single agent (global view)" if t.sarl else f"{len(cfg.line.loaders)} agents, {t.mode}"  # type: ignore[attr-defined]
-    typer.echo(f"training {what}, {cfg.agent.algo}, {t.episodes} episodes of {cfg.env.episode_minutes:g} min -> {run.root}")  # type: ignore[attr-defined]
+    typer.echo(
+        f"training {what}, {cfg.agent.algo}, {t.episodes} episodes of {cfg.env.episode_minutes:g} min -> {run.root}"
+    )  # type: ignore[attr-defined]
     bar = Progress(
         TextColumn("episode"),
         MofNCompleteColumn(),
@@ -237,7 +267,9 @@ def _train(cfg: object, run: object, resume: bool, progress: bool) -> None:
     task = bar.add_task("train", total=t.episodes, info="")
 
     def on_episode(e: int, row: dict[str, object]) -> None:
-        bar.update(task, completed=e, info=f"{row['throughput_per_hour']:.0f}/h  ε {row['epsilon']:.3f}")
+        bar.update(
+            task, completed=e, info=f"{row['throughput_per_hour']:.0f}/h  ε {row['epsilon']:.3f}"
+        )
 
     trainer = Trainer(cfg, run, resume=resume, on_episode=on_episode)  # type: ignore[arg-type]
     try:
@@ -250,8 +282,14 @@ def _train(cfg: object, run: object, resume: bool, progress: bool) -> None:
     except TrainingError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from None
-    best = f"best moving average {rec.best_score:.1f}/h at episode {rec.best_episode}" if rec.best_episode > 0 else "no best (too few episodes)"
-    typer.echo(f"done: {rec.episode} episodes in {rec.wall_seconds:.0f} s; {best}; models in {run.root}")  # type: ignore[attr-defined]
+    best = (
+        f"best moving average {rec.best_score:.1f}/h at episode {rec.best_episode}"
+        if rec.best_episode > 0
+        else "no best (too few episodes)"
+    )
+    typer.echo(
+        f"done: {rec.episode} episodes in {rec.wall_seconds:.0f} s; {best}; models in {run.root}"
+    )  # type: ignore[attr-defined]
 
 
 def main() -> None:  # pragma: no cover - console entry

@@ -14,7 +14,11 @@ from stable_baselines3.dqn.policies import QNetwork
 from torch import nn
 
 # Activations with an exact, allocation-free numpy counterpart (applied in place).
-_ACTIVATIONS: dict[type[nn.Module], str] = {nn.ReLU: "relu", nn.Tanh: "tanh", nn.Identity: "identity"}
+_ACTIVATIONS: dict[type[nn.Module], str] = {
+    nn.ReLU: "relu",
+    nn.Tanh: "tanh",
+    nn.Identity: "identity",
+}
 
 
 class NumpyQNetwork:
@@ -32,7 +36,9 @@ class NumpyQNetwork:
 
     def __init__(self, q_net: QNetwork) -> None:
         if not self.supports(q_net):
-            raise ValueError("NumpyQNetwork needs a Box observation, FlattenExtractor and Linear/ReLU/Tanh layers")
+            raise ValueError(
+                "NumpyQNetwork needs a Box observation, FlattenExtractor and Linear/ReLU/Tanh layers"
+            )
         self.q_net = q_net
         self._layers = [m for m in q_net.q_net if isinstance(m, nn.Linear)]
         # Activation applied after each Linear layer (None: no activation follows it)
@@ -50,12 +56,18 @@ class NumpyQNetwork:
     def supports(q_net: QNetwork) -> bool:
         """Whether ``q_net`` is a plain MLP on a (non-image) Box observation."""
         space = q_net.observation_space
-        if not isinstance(space, spaces.Box) or not isinstance(q_net.features_extractor, FlattenExtractor):
+        if not isinstance(space, spaces.Box) or not isinstance(
+            q_net.features_extractor, FlattenExtractor
+        ):
             return False
         if q_net.normalize_images and is_image_space(space):
             return False
         modules = list(q_net.q_net)
-        if not modules or not isinstance(modules[0], nn.Linear) or not isinstance(modules[-1], nn.Linear):
+        if (
+            not modules
+            or not isinstance(modules[0], nn.Linear)
+            or not isinstance(modules[-1], nn.Linear)
+        ):
             return False
         return all(isinstance(m, nn.Linear) or type(m) in _ACTIVATIONS for m in modules)
 

@@ -51,7 +51,7 @@ class AgentConfig(_Strict):
 
 class TrainingConfig(_Strict):
     mode: Literal["threaded", "alternating"] = "threaded"
-    episodes: PositiveInt = 300
+    episodes: PositiveInt = 1200
     alternate_episodes: PositiveInt = Field(
         default=10, description="alternating mode: episodes each agent learns per turn (K)"
     )

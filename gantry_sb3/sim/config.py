@@ -221,6 +221,13 @@ class LineConfig(_Strict):
                 f"loaders.{n_loaders - 1}.area: {CONVEYOR_OUT} must be in the last loader's area"
             )
         starts = self.start_stations
+        for i, (lo, hi) in enumerate(areas):
+            if not lo <= starts[i] <= hi:  # a default start pushed past the area's end
+                raise ValueError(
+                    f"loaders.{i}.start: no start station left in its work area "
+                    f"{names[lo]}..{names[hi]} (the loaders to its left stand up to "
+                    f"{names[starts[i] - 1]})"
+                )
         for i in range(1, n_loaders):
             if starts[i] <= starts[i - 1]:
                 raise ValueError(

@@ -694,6 +694,12 @@ class Line:
             ld.stop = stop
             ld.t_dep = now
             self._push(now + abs(self.cum[stop] - self.cum[ld.pos]), _EV_STOP, ld.index, ld.token)
+            # It leaves its stop station at once: a neighbour blocked by it may follow now.
+            for j in (ld.index - 1, ld.index + 1):
+                if 0 <= j < self.n_loaders:
+                    nb = self._loaders[j]
+                    if nb.blocked and nb.blocked_by == ld.index and not nb.pending:
+                        self._retry(nb)
             return
         self._block(ld, now, ld.dir, first_try=False)
 

@@ -1,0 +1,234 @@
+"""
+Decisions per second of MaskedDQN vs plain SB3 DQN, same network, same masked env.
+
+Both run at the study's mean cadence (one gradient step per 20 decisions): MaskedDQN with its
+default probabilistic cadence (p = 5% per decision, plus one step per episode end, target sync
+every 10 episodes), SB3's DQN with ``train_freq=20, gradient_steps=1`` (it has no episode-end
+steps, so MaskedDQN does ~20% more gradient steps on the 100-step episodes here). Variants
+separate the gains: fused Adam (MaskedDQN's default optimizer setting) given to SB3's DQN too,
+MaskedDQN with torch's default Adam, MaskedDQN without episode-end steps. ε is fixed at 0.05,
+so nearly all decisions take the greedy path. Also times single predictions.
+
+    python benchmarks/bench_dqn.py [--steps 10000] [--repeats 3] [--threads 1]
+
+``make_env()`` is the env factory: switch it to the real per-agent view when it exists.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections.abc import Callable
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3 import DQN
+
+from gantry_sb3.dqn import ActionRestrictions, MaskedDQN
+
+N_ACTIONS = 8
+OBS_DIM = 24
+NET_ARCH = [32, 32, 32]
+
+
+class SyntheticMaskedEnv(gym.Env):
+    """
+    Cheap stand-in for a per-agent view: a fixed table of random states with action masks,
+    penalties and durations, deterministic transitions, 100-step episodes. Any action is
+    accepted (plain DQN ignores the masks); restricted ones cost a reward of -1.
+    """
+
+    observation_space = spaces.Box(-1.0, 1.0, (OBS_DIM,), np.float32)
+    action_space = spaces.Discrete(N_ACTIONS)
+
+    def __init__(self, n_states: int = 512, episode_length: int = 100, seed: int = 0) -> None:
+        rng = np.random.default_rng(seed)
+        self._obs = rng.uniform(-1, 1, (n_states, OBS_DIM)).astype(np.float32)
+        self._masks = rng.random((n_states, N_ACTIONS)) < 0.5
+        self._masks[np.arange(n_states), rng.integers(N_ACTIONS, size=n_states)] = True
+        self._penalties = np.where(self._masks, 0.0, 100.0).astype(np.float32)
+        self._durations = rng.uniform(1.0, 30.0, (n_states, N_ACTIONS))
+        self._next = rng.integers(n_states, size=(n_states, N_ACTIONS))
+        self._rewards = rng.uniform(0.0, 1.0, (n_states, N_ACTIONS))
+        self._episode_length = episode_length
+        self._state = 0
+        self._t = 0
+
+    def _info(self, duration: float | None = None) -> dict[str, Any]:
+        info: dict[str, Any] = {
+            "action_mask": self._masks[self._state],
+            "penalty": self._penalties[self._state],
+        }
+        if duration is not None:
+            info["duration"] = duration
+        return info
+
+    def action_masks(self) -> np.ndarray:
+        return self._masks[self._state]
+
+    def reset(
+        self, *, seed: int | None = None, options: dict | None = None
+    ) -> tuple[np.ndarray, dict]:
+        super().reset(seed=seed)
+        self._state = int(self.np_random.integers(len(self._obs)))
+        self._t = 0
+        return self._obs[self._state], self._info()
+
+    def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict]:
+        s, a = self._state, int(action)
+        reward = self._rewards[s, a] if self._masks[s, a] else -1.0
+        self._state = int(self._next[s, a])
+        self._t += 1
+        return (
+            self._obs[self._state],
+            float(reward),
+            False,
+            self._t >= self._episode_length,
+            self._info(self._durations[s, a]),
+        )
+
+
+def make_env() -> gym.Env:
+    """Env factory for the benchmark (the lead switches this to the real per-agent view)."""
+    return SyntheticMaskedEnv()
+
+
+COMMON: dict[str, Any] = {
+    "learning_rate": 1e-4,
+    "buffer_size": 100_000,
+    "learning_starts": 1_000,
+    "batch_size": 64,
+    "gamma": 0.99,
+    "policy_kwargs": {"net_arch": NET_ARCH},
+    "device": "cpu",
+    "seed": 0,
+}
+
+
+def make_plain_dqn(**kwargs: Any) -> DQN:
+    return DQN(
+        "MlpPolicy",
+        make_env(),
+        train_freq=20,
+        gradient_steps=1,
+        target_update_interval=1_000,
+        exploration_initial_eps=0.05,
+        exploration_final_eps=0.05,
+        **COMMON,
+        **kwargs,
+    )
+
+
+def make_masked_dqn(**kwargs: Any) -> MaskedDQN:
+    # Study cadence (the defaults); ε fixed at 0.05 (decay factor 1)
+    return MaskedDQN(
+        "MlpPolicy",
+        make_env(),
+        exploration_initial_eps=0.05,
+        exploration_decay=1.0,
+        **COMMON,
+        **kwargs,
+    )
+
+
+def time_call(fn: Callable[[], Any], n: int = 5_000) -> float:
+    """Mean µs per call."""
+    for _ in range(200):
+        fn()
+    start = time.perf_counter()
+    for _ in range(n):
+        fn()
+    return (time.perf_counter() - start) / n * 1e6
+
+
+def time_predictions() -> None:
+    plain, masked = make_plain_dqn(), make_masked_dqn()
+    obs, info = make_env().reset(seed=0)
+    mask = info["action_mask"]
+    obs_t = th.as_tensor(obs[None])
+
+    def torch_forward() -> int:
+        with th.no_grad():
+            return int(masked.q_net(obs_t).argmax())
+
+    restrictions = ActionRestrictions.from_masks(mask, 1, N_ACTIONS, masked.penalty)
+    rows = [
+        (
+            "SB3 DQN.predict(obs, deterministic=True)",
+            lambda: plain.predict(obs, deterministic=True),
+        ),
+        (
+            "MaskedDQN.predict(obs, deterministic=True, action_masks=mask)",
+            lambda: masked.predict(obs, deterministic=True, action_masks=mask),
+        ),
+        (
+            "MaskedDQN per-decision path (_select_actions, greedy)",
+            lambda: masked._select_actions(obs[None], restrictions, 0.0),
+        ),
+        ("  of which numpy forward pass", lambda: masked._q_values(obs[None])),
+        ("torch forward + argmax under no_grad (for comparison)", torch_forward),
+    ]
+    print(f"\n{'single decision, 1 observation':<62} {'µs/call':>8}")
+    for name, fn in rows:
+        print(f"{name:<62} {time_call(fn):>8.1f}")
+
+
+def time_learning(steps: int, repeats: int) -> None:
+    models: dict[str, DQN] = {
+        "SB3 DQN, train_freq=20": make_plain_dqn(),
+        "SB3 DQN, train_freq=20, fused Adam": make_plain_dqn(
+            policy_kwargs={"net_arch": NET_ARCH, "optimizer_kwargs": {"fused": True}}
+        ),
+        "MaskedDQN, defaults (fused Adam)": make_masked_dqn(),
+        "MaskedDQN, torch's default Adam": make_masked_dqn(
+            policy_kwargs={"net_arch": NET_ARCH, "optimizer_kwargs": {}}
+        ),
+        "MaskedDQN, no episode-end steps": make_masked_dqn(episode_end_gradient_steps=0),
+    }
+    rates: dict[str, list[float]] = {name: [] for name in models}
+    updates: dict[str, int] = {}
+    for model in models.values():
+        model.learn(2 * COMMON["learning_starts"])  # past learning_starts, caches warm
+    # Interleaved repeats: other load on the machine hits all variants alike; report the median
+    for _ in range(repeats):
+        for name, model in models.items():
+            before = model._n_updates
+            start = time.perf_counter()
+            model.learn(steps, reset_num_timesteps=False)
+            rates[name].append(steps / (time.perf_counter() - start))
+            updates[name] = model._n_updates - before
+    base = float(np.median(rates["SB3 DQN, train_freq=20"]))
+    print(
+        f"\n{'learn(), one gradient step per ~20 decisions':<40} {'decisions/s':>12} {'grad steps':>11} {'vs SB3':>7}"
+    )
+    for name in models:
+        rate = float(np.median(rates[name]))
+        print(f"{name:<40} {rate:>12.0f} {updates[name]:>11d} {rate / base:>6.2f}x")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "--steps", type=int, default=10_000, help="timed decisions per algorithm and repeat"
+    )
+    parser.add_argument(
+        "--repeats", type=int, default=3, help="interleaved repeats (median reported)"
+    )
+    parser.add_argument(
+        "--threads", type=int, default=1, help="torch intra-op threads (0: torch default)"
+    )
+    args = parser.parse_args()
+    if args.threads > 0:
+        th.set_num_threads(args.threads)
+    print(f"torch {th.__version__}, {th.get_num_threads()} thread(s)")
+    time_predictions()
+    time_learning(args.steps, args.repeats)
+
+
+if __name__ == "__main__":
+    main()

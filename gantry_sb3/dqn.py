@@ -1,0 +1,788 @@
+"""
+Masked, duration-discounted DQN for the per-agent gantry loader envs.
+
+The study's two changes to deep Q-learning, built on SB3's ``DQN`` by overriding a few methods:
+
+1. Action restrictions as penalties: replay entries are (s, P(s), a, r, s', P(s'), d), where the
+   penalty vector P(s) holds a large finite value for each restricted action and 0 for allowed
+   ones. Prediction, greedy selection and the TD target use Q(s, a; θ) − P(s, a); exploration
+   samples uniformly among the allowed actions only.
+2. Duration discount: a step lasts from an agent's request to its next request, so its simulated
+   duration d varies; the target is y = r + γ^d · max_a [Q(s', a; θ⁻) − P(s', a)].
+
+Plus the study's exploration schedule (ε multiplied by λ at each episode end once training has
+begun), training cadence (a gradient step with probability p after each decision and one at each
+episode end, target sync every N episodes) and a numpy fast path for single decisions.
+
+Env interface (all optional; without it ``MaskedDQN`` behaves like plain SB3 DQN):
+``info["action_mask"]`` (bool, True = allowed), ``info["exploration_mask"]`` (bool, defaults to the
+action mask), ``info["penalty"]`` (float vector P(s), defaults to ``penalty * ~action_mask``) and
+``info["duration"]`` (float, defaults to 1), in step and reset infos; ``env.action_masks()`` is the
+fallback for the current state when the infos lack the keys.
+
+Several models can learn in one process, each in its own thread: each has its own numpy
+generators, and they can share one ε (``share_exploration``). Call ``torch.set_num_threads(1)``
+in such a process: for these tiny networks intra-op threads only add overhead and contention.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, ClassVar, NamedTuple, TypeVar
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3 import DQN
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule, TensorDict
+from stable_baselines3.common.utils import polyak_update
+from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecNormalize
+from stable_baselines3.dqn.policies import CnnPolicy, DQNPolicy
+
+from gantry_sb3.fast_policy import NumpyQNetwork
+
+SelfMaskedDQN = TypeVar("SelfMaskedDQN", bound="MaskedDQN")
+
+# Keyword arguments that switch MaskedDQN's study schedules back to SB3 DQN's step-based ones
+# (then set train_freq, gradient_steps, target_update_interval, exploration_fraction as in SB3).
+SB3_SCHEDULES: dict[str, Any] = {
+    "gradient_step_prob": None,
+    "episode_end_gradient_steps": 0,
+    "target_update_episodes": None,
+    "exploration_decay": None,
+}
+
+
+class MaskedReplayBufferSamples(NamedTuple):
+    """``ReplayBufferSamples`` (same leading fields) plus penalties of both states and durations."""
+
+    observations: th.Tensor
+    actions: th.Tensor
+    next_observations: th.Tensor
+    dones: th.Tensor
+    rewards: th.Tensor
+    discounts: th.Tensor | None
+    penalties: th.Tensor
+    next_penalties: th.Tensor
+    durations: th.Tensor
+
+
+class MaskedReplayBuffer(ReplayBuffer):
+    """
+    Replay buffer with entries (s, P(s), a, r, s', P(s'), d): the penalty vectors of both states
+    and the duration of the transition, given to ``add`` by the algorithm.
+
+    Samples with its own generator ``rng`` (the model hands it one seeded from its seed), so models
+    sharing a process do not draw from numpy's global stream. Same arguments as ``ReplayBuffer``.
+    """
+
+    penalties: np.ndarray
+    next_penalties: np.ndarray
+    durations: np.ndarray
+
+    def __init__(
+        self,
+        buffer_size: int,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        device: th.device | str = "auto",
+        n_envs: int = 1,
+        optimize_memory_usage: bool = False,
+        handle_timeout_termination: bool = True,
+    ) -> None:
+        if not isinstance(action_space, spaces.Discrete):
+            raise ValueError("MaskedReplayBuffer needs a Discrete action space")
+        if isinstance(observation_space, spaces.Dict):
+            raise ValueError("MaskedReplayBuffer does not support Dict observation spaces")
+        super().__init__(
+            buffer_size,
+            observation_space,
+            action_space,
+            device=device,
+            n_envs=n_envs,
+            optimize_memory_usage=optimize_memory_usage,
+            handle_timeout_termination=handle_timeout_termination,
+        )
+        shape = (self.buffer_size, self.n_envs, int(action_space.n))
+        self.penalties = np.zeros(shape, dtype=np.float32)
+        self.next_penalties = np.zeros(shape, dtype=np.float32)
+        self.durations = np.ones((self.buffer_size, self.n_envs), dtype=np.float32)
+        self.rng = np.random.default_rng()
+
+    def add(
+        self,
+        obs: np.ndarray,
+        next_obs: np.ndarray,
+        action: np.ndarray,
+        reward: np.ndarray,
+        done: np.ndarray,
+        infos: list[dict[str, Any]],
+        penalties: np.ndarray | None = None,
+        next_penalties: np.ndarray | None = None,
+        durations: np.ndarray | None = None,
+    ) -> None:
+        """
+        As ``ReplayBuffer.add``, plus ``penalties`` P(s) and ``next_penalties`` P(s'), shape
+        (n_envs, n_actions), and ``durations``, shape (n_envs,). Missing ones store 0 / 0 / 1.
+        """
+        # Written before super().add() advances self.pos
+        self.penalties[self.pos] = 0.0 if penalties is None else penalties
+        self.next_penalties[self.pos] = 0.0 if next_penalties is None else next_penalties
+        self.durations[self.pos] = 1.0 if durations is None else durations
+        super().add(obs, next_obs, action, reward, done, infos)
+
+    def sample(self, batch_size: int, env: VecNormalize | None = None) -> MaskedReplayBufferSamples:  # type: ignore[override]
+        if not self.optimize_memory_usage:
+            batch_inds = self.rng.integers(0, self.size(), size=batch_size)
+        elif self.full:
+            # Index self.pos holds no valid transition when obs and next obs share one array
+            batch_inds = (
+                self.rng.integers(1, self.buffer_size, size=batch_size) + self.pos
+            ) % self.buffer_size
+        else:
+            batch_inds = self.rng.integers(0, self.pos, size=batch_size)
+        return self._get_samples(batch_inds, env=env)
+
+    def _get_samples(
+        self, batch_inds: np.ndarray, env: VecNormalize | None = None
+    ) -> MaskedReplayBufferSamples:  # type: ignore[override]
+        env_inds = self.rng.integers(0, self.n_envs, size=len(batch_inds))
+        if self.optimize_memory_usage:
+            next_obs = self.observations[(batch_inds + 1) % self.buffer_size, env_inds]
+        else:
+            next_obs = self.next_observations[batch_inds, env_inds]
+        # Only use dones that are not due to timeouts
+        dones = self.dones[batch_inds, env_inds] * (1 - self.timeouts[batch_inds, env_inds])
+        rewards = self._normalize_reward(self.rewards[batch_inds, env_inds].reshape(-1, 1), env)
+        # Fancy indexing already copied the data: no second copy into torch
+        to_torch = lambda array: self.to_torch(array, copy=False)  # noqa: E731
+        return MaskedReplayBufferSamples(
+            observations=to_torch(
+                self._normalize_obs(self.observations[batch_inds, env_inds], env)
+            ),
+            actions=to_torch(self.actions[batch_inds, env_inds]),
+            next_observations=to_torch(self._normalize_obs(next_obs, env)),
+            dones=to_torch(dones.reshape(-1, 1)),
+            rewards=to_torch(rewards),
+            discounts=None,
+            penalties=to_torch(self.penalties[batch_inds, env_inds]),
+            next_penalties=to_torch(self.next_penalties[batch_inds, env_inds]),
+            durations=to_torch(self.durations[batch_inds, env_inds].reshape(-1, 1)),
+        )
+
+
+@dataclass
+class SharedEpsilon:
+    """Exploration rate ε as a mutable object, so several models can hold the same one."""
+
+    value: float = 1.0
+
+
+class ActionRestrictions:
+    """
+    Action restrictions of one state per env: penalty vector P(s), allowed actions (for greedy
+    selection) and exploration mask (for random actions).
+
+    :param n_envs: number of states (one per env)
+    :param n_actions: size of the Discrete action space
+    :param penalty: penalty of a restricted action when only a bool mask is known
+    """
+
+    def __init__(self, n_envs: int, n_actions: int, penalty: float) -> None:
+        self.n_actions = n_actions
+        self.penalty_value = penalty
+        self.penalty = np.zeros((n_envs, n_actions), dtype=np.float32)
+        self.allowed = np.ones((n_envs, n_actions), dtype=bool)
+        self.explore = np.ones((n_envs, n_actions), dtype=bool)
+
+    @classmethod
+    def from_masks(
+        cls, masks: np.ndarray | None, n_envs: int, n_actions: int, penalty: float
+    ) -> ActionRestrictions:
+        """Restrictions from bool masks (True = allowed), e.g. sb3-contrib's ``action_masks``."""
+        restrictions = cls(n_envs, n_actions, penalty)
+        if masks is not None:
+            for i, mask in enumerate(np.asarray(masks, dtype=bool).reshape(n_envs, n_actions)):
+                restrictions.set_allowed(i, mask)
+        return restrictions
+
+    def read_info(self, i: int, info: dict[str, Any]) -> bool:
+        """Set state ``i`` from an info dict; False (nothing changed) if it has no restriction keys."""
+        allowed = info.get("action_mask")
+        penalty = info.get("penalty")
+        if allowed is None and penalty is None:
+            return False
+        if allowed is None:
+            allowed = np.asarray(penalty) == 0
+        self._set_allowed(i, allowed)
+        if penalty is None:
+            self.penalty[i] = self.penalty_value * ~self.allowed[i]
+        else:
+            self.penalty[i] = penalty
+        explore = info.get("exploration_mask")
+        # A stricter exploration mask that leaves nothing falls back to the action mask
+        self.explore[i] = self.allowed[i] if explore is None or not np.any(explore) else explore
+        return True
+
+    def set_allowed(self, i: int, allowed: np.ndarray) -> None:
+        """Set state ``i`` from a bool mask alone."""
+        self._set_allowed(i, allowed)
+        self.penalty[i] = self.penalty_value * ~self.allowed[i]
+        self.explore[i] = self.allowed[i]
+
+    def clear(self, i: int) -> None:
+        """State ``i`` is unrestricted."""
+        self.penalty[i] = 0.0
+        self.allowed[i] = True
+        self.explore[i] = True
+
+    def _set_allowed(self, i: int, allowed: np.ndarray) -> None:
+        self.allowed[i] = allowed
+        if not self.allowed[i].any():
+            # The env should never do this; treating the state as unrestricted keeps argmax meaningful
+            self.allowed[i] = True
+
+    def random_action(self, i: int, rng: np.random.Generator) -> int:
+        """Uniform among the actions exploration may pick in state ``i``."""
+        choices = np.flatnonzero(self.explore[i])
+        return int(choices[rng.integers(choices.size)])
+
+
+def _default_policy_kwargs(policy_kwargs: dict[str, Any] | None) -> dict[str, Any]:
+    kwargs = {"net_arch": [32, 32, 32], **(policy_kwargs or {})}
+    if (
+        "optimizer_class" not in kwargs
+        and "optimizer_kwargs" not in kwargs
+        and th.__version__ >= "2.4"
+    ):
+        # Fused Adam (same algorithm): its step costs ~50 µs here instead of ~190 µs
+        kwargs["optimizer_kwargs"] = {"fused": True}
+    return kwargs
+
+
+def _innermost(env: VecEnv) -> VecEnv:
+    # VecEnvWrapper keeps its own (never updated) reset_infos; the real ones are innermost
+    while isinstance(env, VecEnvWrapper):
+        env = env.venv
+    return env
+
+
+class MaskedDQNPolicy(DQNPolicy):
+    """
+    ``DQNPolicy`` (MLP by default) whose ``set_training_mode`` skips the module walk when the
+    mode does not change: ``collect_rollouts`` calls it once per rollout, i.e. once per decision at
+    the study's cadence, and the walk costs ~25 µs. Do not toggle sub-modules' modes directly.
+    """
+
+    def set_training_mode(self, mode: bool) -> None:
+        if mode != self.training:
+            super().set_training_mode(mode)
+
+
+class MaskedDQN(DQN):
+    """
+    DQN with action restrictions as penalties and duration-discounted targets (see module doc).
+
+    Defaults follow the study: MLP 3x32 ReLU, batch 64, buffer 10^5, learning_starts 10^4,
+    γ 0.99; ε-decay per episode, gradient step with probability 5% per decision plus one per
+    episode end, target sync every 10 episodes. ``**SB3_SCHEDULES`` restores SB3's step-based
+    cadence and linear ε schedule; without the env keys it then behaves like SB3's DQN.
+
+    Arguments shared with ``DQN`` mean the same (``n_steps`` is not supported), except two
+    defaults: ``device="cpu"`` (a 3x32 MLP gains nothing from a GPU, and decisions run in numpy)
+    and Adam with ``fused=True`` unless ``policy_kwargs`` sets an optimizer (same algorithm,
+    step ~4x cheaper for these small tensors; not bit-identical to the unfused one). Additional:
+
+    :param penalty: P(s, a) of a restricted action when only a bool mask is known (masks given to
+        ``predict``, envs without ``info["penalty"]``). Finite, never inf (0·inf is NaN), and
+        large against the Q-value range: 100 suits rewards of order 1. Greedy selection also
+        never picks a disallowed action even if Q-values spread wider than the penalty.
+    :param duration_discount: discount each transition by γ^d with d = ``info["duration"]``
+        (1 when absent); False: plain γ per step
+    :param gradient_step_prob: after each decision, do one gradient step with this probability
+        (study: 0.05); None: SB3's ``gradient_steps`` per ``train_freq`` rollout (e.g.
+        ``train_freq=20, gradient_steps=1`` for the study's deterministic variant)
+    :param episode_end_gradient_steps: extra gradient steps at each episode end (study: 1),
+        done after the rollout in which the episode ended
+    :param target_update_episodes: sync the target network every this many episodes (study: 10);
+        None: every ``target_update_interval`` steps as in SB3
+    :param exploration_decay: λ: once training has begun (``num_timesteps > learning_starts``),
+        ε is multiplied by λ at each episode end, floored at ``exploration_final_eps``
+        (0.99311 takes 1 to 0.001 in 1000 episodes); None: SB3's linear schedule over
+        ``exploration_fraction`` of the run
+    :param epsilon: a ``SharedEpsilon`` to use (e.g. another model's); default: a new one at
+        ``exploration_initial_eps``
+    :param drive_exploration: whether this model updates ε; False for all but one of the models
+        sharing an ε (or for all, if the trainer sets ``epsilon.value`` itself)
+    :param fast_inference: pick actions with a numpy forward pass when the Q-network is a plain
+        MLP on a Box observation (same actions as torch, several times faster per decision)
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
+        "MlpPolicy": MaskedDQNPolicy,
+        "CnnPolicy": CnnPolicy,
+    }
+    replay_buffer: MaskedReplayBuffer
+
+    def __init__(
+        self,
+        policy: str | type[DQNPolicy],
+        env: GymEnv | str,
+        learning_rate: float | Schedule = 1e-4,
+        buffer_size: int = 100_000,
+        learning_starts: int = 10_000,
+        batch_size: int = 64,
+        tau: float = 1.0,
+        gamma: float = 0.99,
+        train_freq: int | tuple[int, str] = 1,
+        gradient_steps: int = 1,
+        replay_buffer_class: type[MaskedReplayBuffer] | None = None,
+        replay_buffer_kwargs: dict[str, Any] | None = None,
+        optimize_memory_usage: bool = False,
+        target_update_interval: int = 10_000,
+        exploration_fraction: float = 0.1,
+        exploration_initial_eps: float = 1.0,
+        exploration_final_eps: float = 0.001,
+        max_grad_norm: float = 10,
+        penalty: float = 100.0,
+        duration_discount: bool = True,
+        gradient_step_prob: float | None = 0.05,
+        episode_end_gradient_steps: int = 1,
+        target_update_episodes: int | None = 10,
+        exploration_decay: float | None = 0.99311,
+        epsilon: SharedEpsilon | None = None,
+        drive_exploration: bool = True,
+        fast_inference: bool = True,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "cpu",
+        _init_setup_model: bool = True,
+    ) -> None:
+        if not np.isfinite(penalty):
+            raise ValueError("penalty must be finite (0 * inf is NaN)")
+        if gradient_step_prob is None and gradient_steps < 0 and episode_end_gradient_steps > 0:
+            raise ValueError("episode_end_gradient_steps needs gradient_steps >= 0")
+        super().__init__(
+            policy,
+            env,
+            learning_rate=learning_rate,
+            buffer_size=buffer_size,
+            learning_starts=learning_starts,
+            batch_size=batch_size,
+            tau=tau,
+            gamma=gamma,
+            train_freq=train_freq,
+            gradient_steps=gradient_steps,
+            replay_buffer_class=replay_buffer_class or MaskedReplayBuffer,
+            replay_buffer_kwargs=replay_buffer_kwargs,
+            optimize_memory_usage=optimize_memory_usage,
+            target_update_interval=target_update_interval,
+            exploration_fraction=exploration_fraction,
+            exploration_initial_eps=exploration_initial_eps,
+            exploration_final_eps=exploration_final_eps,
+            max_grad_norm=max_grad_norm,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            policy_kwargs=_default_policy_kwargs(policy_kwargs),
+            verbose=verbose,
+            seed=seed,
+            device=device,
+            _init_setup_model=False,
+        )
+        self.penalty = penalty
+        self.duration_discount = duration_discount
+        self.gradient_step_prob = gradient_step_prob
+        self.episode_end_gradient_steps = episode_end_gradient_steps
+        self.target_update_episodes = target_update_episodes
+        self.exploration_decay = exploration_decay
+        self.epsilon = epsilon if epsilon is not None else SharedEpsilon(exploration_initial_eps)
+        self.drive_exploration = drive_exploration
+        self.fast_inference = fast_inference
+        # Gradient steps owed to the study's cadence, consumed by the next train() call
+        self._due_gradient_steps = 0
+        self._n_episodes = 0
+        # Episodes that ended in the last env step (set by _store_transition, used by _on_step)
+        self._n_done = 0
+        self._restrictions: ActionRestrictions | None = None
+        self._next_restrictions: ActionRestrictions | None = None
+        self._durations: np.ndarray | None = None
+        self._env_has_masks = False
+        self._fast_q: NumpyQNetwork | None = None
+
+        if _init_setup_model:
+            self._setup_model()
+
+    # -- ε and cadence as attributes SB3's loop already reads --------------------------------
+
+    @property
+    def exploration_rate(self) -> float:
+        """ε, read from (and written to) the possibly shared ``epsilon``."""
+        return self.epsilon.value
+
+    @exploration_rate.setter
+    def exploration_rate(self, value: float) -> None:
+        # DQN.__init__ sets this before self.epsilon exists: park it in a throwaway holder
+        self.__dict__.setdefault("epsilon", SharedEpsilon()).value = value
+
+    @property
+    def gradient_steps(self) -> int:
+        """
+        Gradient steps ``learn`` does after the current rollout: SB3's fixed number (unless
+        ``gradient_step_prob`` is set) plus those owed to the study's cadence.
+        """
+        if self.gradient_step_prob is None:
+            if self._gradient_steps < 0:
+                return self._gradient_steps  # SB3: as many as steps collected
+            return self._gradient_steps + self._due_gradient_steps
+        return self._due_gradient_steps
+
+    @gradient_steps.setter
+    def gradient_steps(self, value: int) -> None:
+        self._gradient_steps = value
+
+    def share_exploration(self, *others: MaskedDQN) -> None:
+        """Make ``others`` use this model's ε; this model keeps driving its schedule."""
+        for other in others:
+            other.epsilon = self.epsilon
+            other.drive_exploration = False
+
+    # -- setup, seeding, save/load ------------------------------------------------------------
+
+    def _setup_model(self) -> None:
+        # SB3's load() passes extra kwargs through __dict__, where properties never see them
+        for name in ("gradient_steps", "exploration_rate"):
+            if name in self.__dict__:
+                setattr(self, name, self.__dict__.pop(name))
+        if not issubclass(self.replay_buffer_class, MaskedReplayBuffer):  # type: ignore[arg-type]
+            raise ValueError("MaskedDQN needs a MaskedReplayBuffer (sub)class")
+        if isinstance(self.observation_space, spaces.Dict):
+            raise ValueError("MaskedDQN does not support Dict observation spaces")
+        # Generators restored by load() must survive the reseeding in super()._setup_model()
+        saved_rngs = self.__dict__.get("_rng"), self.__dict__.get("_replay_rng")
+        super()._setup_model()
+        if saved_rngs[0] is not None and saved_rngs[1] is not None:
+            self._rng, self._replay_rng = saved_rngs
+        self.replay_buffer.rng = self._replay_rng
+        use_fast = self.fast_inference and NumpyQNetwork.supports(self.q_net)
+        self._fast_q = NumpyQNetwork(self.q_net) if use_fast else None
+
+    def set_random_seed(self, seed: int | None = None) -> None:
+        """Seed SB3's generators and this model's own ones (exploration, cadence, replay)."""
+        super().set_random_seed(seed)
+        # Own generators: several models in one process must not share numpy's global stream
+        self._rng, self._replay_rng = (
+            np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(2)
+        )
+        if self.replay_buffer is not None:
+            self.replay_buffer.rng = self._replay_rng
+
+    def set_parameters(
+        self,
+        load_path_or_dict: str | TensorDict,
+        exact_match: bool = True,
+        device: th.device | str = "auto",
+    ) -> None:
+        super().set_parameters(load_path_or_dict, exact_match=exact_match, device=device)
+        if self._fast_q is not None:
+            self._fast_q.refresh()
+
+    def load_replay_buffer(self, path: Any, truncate_last_traj: bool = True) -> None:
+        super().load_replay_buffer(path, truncate_last_traj)
+        # Sampling continues the model's generator (saved with the model), not the pickled copy
+        self.replay_buffer.rng = self._replay_rng
+
+    def _excluded_save_params(self) -> list[str]:
+        # The numpy mirror only holds views of the policy's weights; it is rebuilt on load
+        return [*super()._excluded_save_params(), "_fast_q"]
+
+    def _setup_learn(
+        self,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        reset_num_timesteps: bool = True,
+        tb_log_name: str = "run",
+        progress_bar: bool = False,
+    ) -> tuple[int, BaseCallback]:
+        resets_env = reset_num_timesteps or self._last_obs is None
+        result = super()._setup_learn(
+            total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
+        )
+        assert self.env is not None
+        self._env_has_masks = self.env.has_attr("action_masks")
+        n_envs, n_actions = self.env.num_envs, int(self.action_space.n)
+        if (
+            resets_env
+            or self._restrictions is None
+            or self._restrictions.penalty.shape != (n_envs, n_actions)
+        ):
+            self._restrictions = ActionRestrictions(n_envs, n_actions, self.penalty)
+            self._next_restrictions = ActionRestrictions(n_envs, n_actions, self.penalty)
+            self._durations = np.ones(n_envs, dtype=np.float32)
+            self._read_current_restrictions(list(range(n_envs)))
+        return result
+
+    # -- collecting experience ------------------------------------------------------------------
+
+    def _read_current_restrictions(self, indices: list[int]) -> None:
+        """Current-state restrictions of freshly reset envs: reset infos, else ``action_masks()``."""
+        assert self.env is not None and self._restrictions is not None
+        reset_infos = _innermost(self.env).reset_infos
+        unknown = []
+        for i in indices:
+            if not self._restrictions.read_info(i, reset_infos[i]):
+                self._restrictions.clear(i)
+                unknown.append(i)
+        self._ask_env_masks(self._restrictions, unknown)
+
+    def _ask_env_masks(self, restrictions: ActionRestrictions, indices: list[int]) -> None:
+        # Slow path (one env_method call): only for envs whose infos lack the restriction keys
+        if indices and self._env_has_masks:
+            assert self.env is not None
+            for i, mask in zip(
+                indices, self.env.env_method("action_masks", indices=indices), strict=True
+            ):
+                restrictions.set_allowed(i, mask)
+
+    def _select_actions(
+        self, obs: np.ndarray, restrictions: ActionRestrictions, eps: float
+    ) -> np.ndarray:
+        """ε-greedy on Q − P: random actions among the exploration mask, greedy among allowed ones."""
+        n = obs.shape[0]
+        if n == 1:
+            # One env, the per-decision case: scalar draws, no batch bookkeeping
+            if eps > 0 and self._rng.random() < eps:
+                return np.array([restrictions.random_action(0, self._rng)])
+            scores = self._q_values(obs)[0] - restrictions.penalty[0]
+            return np.array([np.where(restrictions.allowed[0], scores, -np.inf).argmax()])
+        explore = self._rng.random(n) < eps if eps > 0 else np.zeros(n, dtype=bool)
+        actions = np.empty(n, dtype=np.int64)
+        if not explore.all():
+            scores = self._q_values(obs) - restrictions.penalty
+            # Q − P already ranks restricted actions last unless Q spreads exceed the penalty;
+            # the hard mask makes "never a disallowed action" hold regardless
+            actions[:] = np.where(restrictions.allowed, scores, -np.inf).argmax(axis=1)
+        for i in np.flatnonzero(explore):
+            actions[i] = restrictions.random_action(i, self._rng)
+        return actions
+
+    def _q_values(self, obs: np.ndarray) -> np.ndarray:
+        """Q(s, ·; θ) for a batch of observations, as numpy."""
+        if self._fast_q is not None:
+            return self._fast_q(obs)
+        with th.no_grad():
+            return self.q_net(th.as_tensor(obs, device=self.device)).cpu().numpy()
+
+    def _sample_action(
+        self,
+        learning_starts: int,
+        action_noise: Any = None,
+        n_envs: int = 1,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        # Warm-up explores too, but unlike SB3 only among the allowed actions
+        eps = 1.0 if self.num_timesteps < learning_starts else self.exploration_rate
+        assert self._last_obs is not None and self._restrictions is not None
+        actions = self._select_actions(self._last_obs, self._restrictions, eps)  # type: ignore[arg-type]
+        return actions, actions
+
+    def _store_transition(
+        self,
+        replay_buffer: ReplayBuffer,
+        buffer_action: np.ndarray,
+        new_obs: np.ndarray | dict[str, np.ndarray],
+        reward: np.ndarray,
+        dones: np.ndarray,
+        infos: list[dict[str, Any]],
+    ) -> None:
+        """SB3's ``_store_transition`` (non-Dict observations) plus P(s), P(s') and durations."""
+        assert self._restrictions is not None and self._next_restrictions is not None
+        assert self._durations is not None
+        current, following = self._restrictions, self._next_restrictions
+        # P(s'): for an env whose episode ended, its step info still describes the terminal state
+        unknown = []
+        for i, info in enumerate(infos):
+            self._durations[i] = info.get("duration", 1.0)
+            if not following.read_info(i, info):
+                following.clear(i)
+                if not dones[i]:
+                    unknown.append(i)
+        self._ask_env_masks(following, unknown)
+
+        if self._vec_normalize_env is not None:
+            new_obs_ = self._vec_normalize_env.get_original_obs()
+            reward_ = self._vec_normalize_env.get_original_reward()
+        else:
+            self._last_original_obs, new_obs_, reward_ = self._last_obs, new_obs, reward
+        done_envs = np.flatnonzero(dones)
+        next_obs = new_obs_
+        if done_envs.size:
+            # The VecEnv auto-reset put the new episode's first observation there
+            next_obs = np.copy(new_obs_)
+            for i in done_envs:
+                terminal = infos[i].get("terminal_observation")
+                if terminal is not None:
+                    next_obs[i] = terminal
+                    if self._vec_normalize_env is not None:
+                        next_obs[i] = self._vec_normalize_env.unnormalize_obs(next_obs[i, :])
+        replay_buffer.add(
+            self._last_original_obs,  # type: ignore[arg-type]
+            next_obs,  # type: ignore[arg-type]
+            buffer_action,
+            reward_,
+            dones,
+            infos,
+            penalties=current.penalty,  # type: ignore[call-arg]
+            next_penalties=following.penalty,
+            durations=self._durations,
+        )
+        self._last_obs = new_obs  # type: ignore[assignment]
+        if self._vec_normalize_env is not None:
+            self._last_original_obs = new_obs_
+
+        # s' is the new current state, except where an episode ended: there it is the reset state
+        self._restrictions, self._next_restrictions = following, current
+        if done_envs.size:
+            self._read_current_restrictions(done_envs.tolist())
+        self._n_done = int(done_envs.size)
+
+    def _on_step(self) -> None:
+        """Target sync, the study's cadence and ε schedule; called after each env step."""
+        self._n_calls += 1
+        n_done = self._n_done
+        if self.target_update_episodes is None:
+            if self._n_calls % max(self.target_update_interval // self.n_envs, 1) == 0:
+                self._sync_target()
+        elif n_done:
+            before, self._n_episodes = self._n_episodes, self._n_episodes + n_done
+            if (
+                self._n_episodes // self.target_update_episodes
+                > before // self.target_update_episodes
+            ):
+                self._sync_target()
+
+        if self.num_timesteps > self.learning_starts:  # training has begun (as in SB3's learn)
+            if self.gradient_step_prob is not None:
+                p = self.gradient_step_prob
+                # One Bernoulli draw per decision (a scalar draw is much cheaper than binomial)
+                due = (
+                    self._rng.random() < p
+                    if self.n_envs == 1
+                    else self._rng.binomial(self.n_envs, p)
+                )
+                self._due_gradient_steps += int(due)
+            self._due_gradient_steps += self.episode_end_gradient_steps * n_done
+            if self.drive_exploration and self.exploration_decay is not None and n_done:
+                self.exploration_rate = max(
+                    self.exploration_final_eps,
+                    self.exploration_rate * self.exploration_decay**n_done,
+                )
+        if self.drive_exploration and self.exploration_decay is None:
+            self.exploration_rate = self.exploration_schedule(self._current_progress_remaining)
+        self.logger.record("rollout/exploration_rate", self.exploration_rate)
+
+    def _sync_target(self) -> None:
+        polyak_update(self.q_net.parameters(), self.q_net_target.parameters(), self.tau)
+        # Copy running stats, see SB3 GH issue #996
+        polyak_update(self.batch_norm_stats, self.batch_norm_stats_target, 1.0)
+
+    # -- learning -------------------------------------------------------------------------------
+
+    def _td_target(self, replay_data: MaskedReplayBufferSamples) -> th.Tensor:
+        """y = r + γ^d · max_a [Q(s', a; θ⁻) − P(s', a)] (γ per step without duration discount)."""
+        with th.no_grad():
+            next_q_values = (
+                self.q_net_target(replay_data.next_observations) - replay_data.next_penalties
+            )
+            next_q_values, _ = next_q_values.max(dim=1, keepdim=True)
+            discounts = self.gamma**replay_data.durations if self.duration_discount else self.gamma
+            return replay_data.rewards + (1 - replay_data.dones) * discounts * next_q_values
+
+    def train(self, gradient_steps: int, batch_size: int = 100) -> None:
+        self._due_gradient_steps = 0
+        if gradient_steps <= 0:
+            return
+        self.policy.set_training_mode(True)
+        self._update_learning_rate(self.policy.optimizer)
+
+        losses, q_max = [], []
+        for _ in range(gradient_steps):
+            replay_data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
+            target_q_values = self._td_target(replay_data)
+            # The penalised Q − P is compared with the target, as in the study
+            q_values = self.q_net(replay_data.observations) - replay_data.penalties
+            current_q_values = th.gather(q_values, dim=1, index=replay_data.actions.long())
+            loss = th.nn.functional.smooth_l1_loss(current_q_values, target_q_values)
+            losses.append(loss.item())
+            q_max.append(q_values.detach().max(dim=1).values.mean().item())
+
+            self.policy.optimizer.zero_grad()
+            loss.backward()
+            th.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
+            self.policy.optimizer.step()
+
+        self._n_updates += gradient_steps
+        if self._fast_q is not None:
+            self._fast_q.refresh()
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        self.logger.record("train/loss", np.mean(losses))
+        self.logger.record("train/q_max_mean", np.mean(q_max))
+
+    # -- acting ---------------------------------------------------------------------------------
+
+    def predict(  # type: ignore[override]
+        self,
+        observation: np.ndarray,
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+        action_masks: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        """
+        ε-greedy action on Q − P (sb3-contrib's signature, so its maskable ``evaluate_policy``
+        and ``MaskableEvalCallback`` work). ``action_masks`` (True = allowed) of shape
+        (n_actions,) or (n_envs, n_actions); without them, SB3 DQN's behaviour.
+        """
+        vectorized = self.policy.is_vectorized_observation(observation)
+        obs = np.asarray(observation).reshape((-1, *self.observation_space.shape))  # type: ignore[misc]
+        n_actions = int(self.action_space.n)  # type: ignore[attr-defined]
+        restrictions = ActionRestrictions.from_masks(
+            action_masks, obs.shape[0], n_actions, self.penalty
+        )
+        actions = self._select_actions(
+            obs, restrictions, 0.0 if deterministic else self.exploration_rate
+        )
+        return (actions if vectorized else actions.squeeze(axis=0)), state
+
+    def learn(
+        self: SelfMaskedDQN,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 4,
+        tb_log_name: str = "MaskedDQN",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfMaskedDQN:
+        return super().learn(
+            total_timesteps=total_timesteps,
+            callback=callback,
+            log_interval=log_interval,
+            tb_log_name=tb_log_name,
+            reset_num_timesteps=reset_num_timesteps,
+            progress_bar=progress_bar,
+        )
+
+
+__all__ = [
+    "SB3_SCHEDULES",
+    "ActionRestrictions",
+    "MaskedDQN",
+    "MaskedDQNPolicy",
+    "MaskedReplayBuffer",
+    "MaskedReplayBufferSamples",
+    "SharedEpsilon",
+]

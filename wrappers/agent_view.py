@@ -1,0 +1,161 @@
+"""One loader's Gymnasium view of a shared line: the per-agent MDP of the method.
+
+``reset()`` returns loader i's first request; ``step(a)`` applies local action ``a`` to loader
+i and advances the shared line until loader i requests again. Machines finishing, arrivals and
+the other loaders' actions reach the agent only as a change of state between two of its own
+requests: every transition (s_t, a_t, r, s_t+1) ends with a_t fully executed, and none ends at
+another loader's request. The reward is that of a_t (from the simulator's reward type, through
+the line's :class:`~gantry_sb3.rewards.RewardCalculator`); ``info["duration"]`` is the simulated
+time the transition took (for SMDP discounting).
+
+Episodes last ``EnvConfig.episode_minutes`` of simulated time and end with ``truncated=True``
+(never ``terminated``: the line runs on, the task is continuing). The action cut off by the end
+earns 0; its duration is the time since the last request.
+
+``info`` keys (step): ``duration``, ``sim_time``, ``reward_type`` (RewardType name),
+``valid`` (the simulator did what the action says), ``throughput_per_hour`` (running),
+``action_mask``, ``exploration_mask``, ``penalty`` (float32 P(s)) for the returned state;
+at the episode end also ``episode_stats`` (:class:`~gantry_sb3.sim.line.LineStats`; not when
+the line was closed).
+``reset`` info has ``sim_time`` and the three mask entries.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from gantry_sb3.restrictions import ActionRules
+from gantry_sb3.sim.line import RewardType
+
+from .observation import make_observation
+from .shared import SharedLine
+
+_REWARD_NAMES = [r.name for r in RewardType]  # enum .name is slow on the hot path
+
+
+class AgentView(gym.Env):
+    """Loader ``loader``'s view of ``shared``. See the module docstring."""
+
+    metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012 (gymnasium's convention)
+
+    def __init__(self, shared: SharedLine, loader: int) -> None:
+        super().__init__()
+        shared._register(loader, self)
+        self.shared = shared
+        self.loader = loader
+        cfg = shared.env_config
+        line = shared.line
+        self._line = line
+        self.rules = ActionRules(line, loader, cfg.restrictions)
+        self.actions = self.rules.actions
+        self.action_names: list[str] = list(self.actions.names)
+        self._obs = make_observation(cfg.observation, line, loader)
+        self.observation_space = self._obs.space
+        self.action_space = spaces.Discrete(self.actions.n)
+        self._to_global = self.actions.to_global
+        self._penalty = float(cfg.penalty)
+        self._rewards = shared.rewards
+        self._t_request = 0.0
+        self._in_episode = False
+        self._end_pending = False  # reset returned without a turn (closed, or no request)
+
+    # ------------------------------------------------------------------ gymnasium API
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        super().reset(seed=seed)
+        self._in_episode = self.shared._reset_turn(self.loader, seed)
+        self._end_pending = not self._in_episode
+        line = self._line
+        self._t_request = line.time
+        obs = self._observe()
+        return obs, self._mask_info({"sim_time": line.time})
+
+    def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        if not self._in_episode:
+            self.shared._raise_if_aborted()
+            if self._end_pending or self.shared._stopped:  # return promptly, truncated
+                self._end_pending = False
+                return self._observe(), 0.0, False, True, self._end_info()
+            raise RuntimeError("step() before reset() or after the episode ended")
+        i = self.loader
+        line = self._line
+        if self.shared._step_turn(i, self._to_global[int(action)]):
+            c = line.completion[i]
+            reward = self._rewards.reward(i, c)
+            self._t_request = line.time
+            obs = self._observe()
+            t = line.time
+            info = {
+                "duration": c.since_last_request,
+                "sim_time": t,
+                "reward_type": _REWARD_NAMES[c.reward_type],
+                "valid": c.valid,
+                "throughput_per_hour": line.finished * 3600.0 / t if t > 0 else 0.0,
+            }
+            return obs, reward, False, False, self._mask_info(info)
+        # Episode end (or stop): the action is unfinished and earns nothing yet.
+        self._in_episode = False
+        return self._observe(), 0.0, False, True, self._end_info()
+
+    @property
+    def n_loaders(self) -> int:
+        return self._line.n_loaders
+
+    def close(self) -> None:
+        """The agent is done: its loader goes to a co-player (FIFO), the other views go on.
+
+        Call it from the thread that steps this view (at its turn or after an episode end).
+        """
+        self.shared.release(self.loader)
+        self._in_episode = self._end_pending = False
+        super().close()
+
+    # ------------------------------------------------------------------ masks
+    def action_masks(self) -> np.ndarray:
+        """Allowed local actions in the current state (sb3-contrib MaskablePPO convention)."""
+        return self.rules.mask.copy()
+
+    def exploration_mask(self) -> np.ndarray:
+        """Actions random exploration may pick (may be stricter than :meth:`action_masks`)."""
+        return self.rules.explore.copy()
+
+    def penalty_vector(self) -> np.ndarray:
+        """P(s): the penalty for each restricted action, 0 for allowed ones (float32)."""
+        return self.rules.penalty(self._penalty)
+
+    # ------------------------------------------------------------------ internals
+    def _observe(self) -> np.ndarray:
+        self.rules.update()
+        return self._obs.build()
+
+    def _mask_info(self, info: dict[str, Any]) -> dict[str, Any]:
+        rules = self.rules
+        info["action_mask"] = rules.mask.copy()
+        info["exploration_mask"] = rules.explore.copy()
+        info["penalty"] = rules.penalty(self._penalty)
+        return info
+
+    def _end_info(self) -> dict[str, Any]:
+        line = self._line
+        t = line.time
+        info = {
+            "duration": t - self._t_request,
+            "sim_time": t,
+            "reward_type": "NONE",
+            "valid": True,
+            "throughput_per_hour": line.finished * 3600.0 / t if t > 0 else 0.0,
+        }
+        if not self.shared._stopped:
+            # A real end (not a stop). The line is reset right after (auto-reset): its episode
+            # statistics go now.
+            info["episode_stats"] = line.stats()
+        return self._mask_info(info)
+
+    def describe(self) -> list[str]:
+        """Observation feature names, in vector order."""
+        return self._obs.describe()

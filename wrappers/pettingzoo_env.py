@@ -1,0 +1,168 @@
+"""PettingZoo AEC environment over the line: every loader is an agent, turns follow requests.
+
+Optional: this module needs the ``pettingzoo`` extra (``gantry_sb3.wrappers`` does not import it).
+
+* ``agent_selection`` is the requesting loader (``loader_<i>``, 0-based); the line runs on
+  from one request to the next, whichever loader it belongs to.
+* Observations are dicts: ``observation`` (the agent's local or global vector, as in
+  :class:`~gantry_sb3.wrappers.agent_view.AgentView`) and ``action_mask`` (int8, allowed local
+  actions), the PettingZoo convention for masked actions.
+* The reward of a loader's action arrives at its next request; ``_cumulative_rewards`` carries
+  it until the agent acts. ``infos[agent]`` holds ``duration`` (time between the agent's two
+  requests), ``sim_time``, ``reward_type``, ``action_mask``, ``exploration_mask``, ``penalty``.
+* The episode ends for all agents together at the end time (``truncated``); the actions still
+  running earn nothing.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+try:
+    from pettingzoo import AECEnv
+except ImportError as exc:  # pragma: no cover - depends on the installed extras
+    raise ImportError(
+        "gantry_sb3.wrappers.pettingzoo_env needs PettingZoo: pip install 'gantry-sb3[pettingzoo]'"
+    ) from exc
+from gymnasium import spaces
+
+from gantry_sb3.restrictions import ActionRules
+from gantry_sb3.rewards import RewardCalculator
+from gantry_sb3.sim.config import LineConfig
+from gantry_sb3.sim.line import Line
+
+from .config import EnvConfig
+from .observation import make_observation
+
+
+class GantryAECEnv(AECEnv):
+    """All loaders of one line as PettingZoo AEC agents. See the module docstring."""
+
+    metadata = {"name": "gantry_line_v0", "render_modes": [], "is_parallelizable": False}  # noqa: RUF012
+
+    def __init__(
+        self,
+        line_config: LineConfig,
+        env_config: EnvConfig | None = None,
+        seed: int | None = None,
+    ) -> None:
+        super().__init__()
+        self.env_config = cfg = env_config if env_config is not None else EnvConfig()
+        self.line = line = Line(line_config, seed)
+        self.end_time = cfg.episode_seconds
+        self.reward_calculator = RewardCalculator(cfg.rewards, line.n_steps, line.n_loaders)
+        n = line.n_loaders
+        self.possible_agents = [f"loader_{i}" for i in range(n)]
+        self._index = {a: i for i, a in enumerate(self.possible_agents)}
+        self._rules = [ActionRules(line, i, cfg.restrictions) for i in range(n)]
+        self._obs = [make_observation(cfg.observation, line, i) for i in range(n)]
+        self._penalty = float(cfg.penalty)
+        self._observation_spaces = {
+            a: spaces.Dict(
+                {
+                    "observation": self._obs[i].space,
+                    "action_mask": spaces.Box(0, 1, (self._rules[i].actions.n,), dtype=np.int8),
+                }
+            )
+            for a, i in self._index.items()
+        }
+        self._action_spaces = {
+            a: spaces.Discrete(self._rules[i].actions.n) for a, i in self._index.items()
+        }
+        self.action_names = {a: list(self._rules[i].actions.names) for a, i in self._index.items()}
+        self._seeds = np.random.default_rng(seed)
+        self._t_request = [0.0] * n
+        self.agents: list[str] = []
+
+    def observation_space(self, agent: str) -> spaces.Space:
+        return self._observation_spaces[agent]
+
+    def action_space(self, agent: str) -> spaces.Space:
+        return self._action_spaces[agent]
+
+    # ------------------------------------------------------------------ AEC API
+    def reset(self, seed: int | None = None, options: dict[str, Any] | None = None) -> None:
+        if seed is not None:
+            self._seeds = np.random.default_rng(seed)
+        line = self.line
+        line.reset(int(self._seeds.integers(2**63)))
+        self.reward_calculator.reset()
+        self.agents = list(self.possible_agents)
+        self.rewards = dict.fromkeys(self.agents, 0.0)
+        self._cumulative_rewards = dict.fromkeys(self.agents, 0.0)
+        self.terminations = dict.fromkeys(self.agents, False)
+        self.truncations = dict.fromkeys(self.agents, False)
+        self.infos = {a: {} for a in self.agents}
+        self._t_request = [0.0] * line.n_loaders
+        j = line.next_request(self.end_time)
+        self.agent_selection = self.possible_agents[j]
+        self.infos[self.agent_selection] = self._request_info(j, {"duration": 0.0})
+
+    def observe(self, agent: str) -> dict[str, np.ndarray]:
+        i = self._index[agent]
+        rules = self._rules[i]
+        rules.update()
+        return {"observation": self._obs[i].build(), "action_mask": rules.mask.astype(np.int8)}
+
+    def step(self, action: int | None) -> None:
+        agent = self.agent_selection
+        if self.terminations[agent] or self.truncations[agent]:
+            self._was_dead_step(action)
+            return
+        i = self._index[agent]
+        line = self.line
+        self._cumulative_rewards[agent] = 0.0
+        self.rewards = dict.fromkeys(self.agents, 0.0)
+        line.apply(i, self._rules[i].actions.to_global[int(action)])  # type: ignore[arg-type]
+        j = line.next_request(self.end_time)
+        if j < 0:
+            # Episode end for everyone; the running actions are unfinished and earn nothing.
+            t = line.time
+            stats = line.stats()
+            for a, k in self._index.items():
+                self.truncations[a] = True
+                self.infos[a] = self._request_info(
+                    k,
+                    {
+                        "duration": t - self._t_request[k],
+                        "reward_type": "NONE",
+                        "episode_stats": stats,
+                    },
+                )
+            self.agent_selection = self.agents[0]
+        else:
+            c = line.completion[j]
+            name = self.possible_agents[j]
+            self.rewards[name] = self.reward_calculator.reward(j, c)
+            self.infos[name] = self._request_info(
+                j,
+                {
+                    "duration": c.since_last_request,
+                    "reward_type": c.reward_type.name,
+                    "valid": c.valid,
+                },
+            )
+            self.agent_selection = name
+        self._accumulate_rewards()
+
+    def render(self) -> None:
+        return None
+
+    def close(self) -> None:
+        pass
+
+    # ------------------------------------------------------------------ internals
+    def _request_info(self, i: int, info: dict[str, Any]) -> dict[str, Any]:
+        line = self.line
+        t = line.time
+        self._t_request[i] = t
+        rules = self._rules[i]
+        rules.update()
+        info["sim_time"] = t
+        info["throughput_per_hour"] = line.finished * 3600.0 / t if t > 0 else 0.0
+        info["action_mask"] = rules.mask.copy()
+        info["exploration_mask"] = rules.explore.copy()
+        info["penalty"] = rules.penalty(self._penalty)
+        return info
