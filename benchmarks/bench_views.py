@@ -21,10 +21,10 @@ import argparse
 import time
 
 import numpy as np
-from gantry_sb3.wrappers import EnvConfig, SharedLine
 
 from gantry_sb3.presets import load_preset, preset_names
 from gantry_sb3.sim import FifoController, LineConfig
+from gantry_sb3.wrappers import EnvConfig, SharedLine
 
 
 def sample(mask: np.ndarray, rng: np.random.Generator) -> int:

@@ -10,15 +10,6 @@ from collections.abc import Callable
 
 import numpy as np
 import pytest
-from gantry_sb3.wrappers import (
-    AgentView,
-    EnvConfig,
-    GlobalView,
-    ModelCoPlayer,
-    SharedLine,
-    SharedLineAbortedError,
-    run_threads,
-)
 from gymnasium.utils.env_checker import check_env
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -28,6 +19,15 @@ from gantry_sb3.restrictions import ActionRules, Restriction, RestrictionConfig
 from gantry_sb3.rewards import RewardCalculator, RewardConfig
 from gantry_sb3.sim import Completion, FifoController, Kind, Line, LineConfig, RewardType
 from gantry_sb3.sim.line import EMPTY, FAILED, FINISHED, PROCESSING, WAIT
+from gantry_sb3.wrappers import (
+    AgentView,
+    EnvConfig,
+    GlobalView,
+    ModelCoPlayer,
+    SharedLine,
+    SharedLineAbortedError,
+    run_threads,
+)
 
 ALL_RULES = RestrictionConfig(enabled=tuple(range(1, 13)))
 CI, A, B, C, D, E, F, CO = range(8)  # stations of the 3x2 presets
@@ -827,8 +827,9 @@ def test_released_view_hands_its_loader_to_fifo() -> None:
 # ---------------------------------------------------------------------------- PettingZoo
 def test_pettingzoo_aec_api() -> None:
     pytest.importorskip("pettingzoo")
-    from gantry_sb3.wrappers.pettingzoo_env import GantryAECEnv
     from pettingzoo.test import api_test
+
+    from gantry_sb3.wrappers.pettingzoo_env import GantryAECEnv
 
     for name in ("exp2-restricted", "three-loaders-4x2"):
         env = GantryAECEnv(preset(name), EnvConfig(episode_minutes=2), seed=0)
