@@ -78,7 +78,9 @@ def test_fault_in_one_thread_ends_the_run(tmp_path: Path) -> None:
     run = RunDirectory(tmp_path / "run")
     run.create()
     started = time.perf_counter()
-    with pytest.raises(TrainingError, match="agent 1 failed: ValueError\\('injected fault'\\)") as err:
+    with pytest.raises(
+        TrainingError, match="agent 1 failed: ValueError\\('injected fault'\\)"
+    ) as err:
         Trainer(tiny(episodes=50), run, fault=fault).run()
     assert "Traceback" in str(err.value)
     assert time.perf_counter() - started < 60
@@ -106,7 +108,9 @@ def test_sigint_saves_and_resume_continues(tmp_path: Path) -> None:
     cfg_file.write_text(yaml.safe_dump(base))
     root = tmp_path / "run"
     proc = subprocess.Popen(
-        _cli("train", "-c", str(cfg_file), "--run-dir", str(root), "--no-progress", "--save-replay"),
+        _cli(
+            "train", "-c", str(cfg_file), "--run-dir", str(root), "--no-progress", "--save-replay"
+        ),
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -140,3 +144,23 @@ def test_sigint_saves_and_resume_continues(tmp_path: Path) -> None:
     assert episodes == list(range(1, stopped_at + 3))
     assert run.read_state()["episode"] == stopped_at + 2
     assert run.model_path(0, "final").is_file()
+
+
+@pytest.mark.parametrize(
+    ("algo", "sarl"), [("maskable-ppo", False), ("sb3-dqn", False), ("dqn", True)]
+)
+def test_other_learners_and_single_agent_write_a_run(tmp_path: Path, algo: str, sarl: bool) -> None:
+    over = {k: dict(v) for k, v in TINY.items()}
+    over["agent"]["algo"] = algo
+    over["training"].update({"episodes": 3, "sarl": sarl})
+    cfg = load_run_config("exp2-restricted", overrides=over)
+    run = train(cfg, tmp_path / "run")
+    assert [int(r["episode"]) for r in metric_rows(run)] == [1, 2, 3]
+    agents = [0] if sarl else [0, 1]
+    assert run.agent_indices() == agents
+    for i in agents:
+        model = load_model(algo, run.model_path(i, "final"))
+        assert (
+            type(model).__name__
+            == {"maskable-ppo": "MaskablePPO", "sb3-dqn": "DQN", "dqn": "MaskedDQN"}[algo]
+        )
