@@ -292,6 +292,100 @@ def _train(cfg: object, run: object, resume: bool, progress: bool) -> None:
     )  # type: ignore[attr-defined]
 
 
+class Which(str, Enum):
+    best = "best"
+    final = "final"
+
+
+@app.command()
+def evaluate(
+    run_dir: Annotated[Path | None, typer.Argument(help="a run directory written by `train`")] = None,
+    agent: Annotated[
+        list[Path] | None, typer.Option("--agent", help="a model zip, once per loader (left to right)")
+    ] = None,
+    model: Annotated[Which, typer.Option(help="which saved model of the run")] = Which.best,
+    episodes: Annotated[int, typer.Option(min=1)] = 100,
+    hours: Annotated[float, typer.Option(min=0.001, help="simulated hours per episode")] = 2.0,
+    seed: Annotated[int, typer.Option(help="episodes use seeds seed, seed+1, ...")] = 10_000,
+    preset: PresetOpt = None,
+    config: ConfigOpt = None,
+    json_out: JsonOpt = False,
+) -> None:
+    """Validate saved models greedily (masks applied) against FIFO, heuristic, random and the bound."""
+    from gantry_sb3.bound import throughput_bound
+    from gantry_sb3.evaluation import (
+        MaskedRandom,
+        check_spaces,
+        evaluate_agents,
+        load_agent,
+        run_episodes,
+    )
+    from gantry_sb3.learning.config import load_run_config, run_config_from_file
+    from gantry_sb3.learning.rundir import RunDirectory, atomic_write_text
+    from gantry_sb3.sim import FifoController, HeuristicController
+
+    try:
+        if (run_dir is None) == (not agent):
+            fail("give a run directory or --agent zips (one per loader), not both")
+        run = None
+        if run_dir is not None:
+            run = RunDirectory(run_dir)
+            if not run.config_path.is_file():
+                fail(f"{run_dir} is not a run directory (no config.yaml)")
+            cfg = run_config_from_file(run.config_path)
+            indices = run.agent_indices()
+            paths = [run.model_path(i, model.value) for i in indices]
+            if not paths or not any(p.is_file() for p in paths):
+                fail(f"{run_dir} has no {model.value} models (agent_<i>/{model.value}.zip)")
+            sarl = cfg.training.sarl
+        else:
+            paths = list(agent or [])
+            sarl = False
+            cfg = load_run_config(preset, config)
+        if preset is not None or config is not None:
+            other = load_run_config(preset, config)
+            cfg = cfg.model_copy(update={"line": other.line})  # same agents, another line
+        models = [load_agent(p) for p in paths]
+        if run_dir is None and len(models) == 1 and len(cfg.line.loaders) > 1:
+            sarl = True  # one zip for several loaders: a single-agent (global view) model
+        check_spaces(models, cfg.line, cfg.env, sarl)
+    except ConfigError as exc:
+        fail(str(exc))
+    kw = {"episodes": episodes, "hours": hours, "seed": seed}
+    learned = evaluate_agents(models, cfg.line, cfg.env, sarl, **kw)
+    fifo = run_episodes(cfg.line, FifoController(), **kw)
+    heuristic = run_episodes(cfg.line, HeuristicController(), **kw)
+    random = run_episodes(cfg.line, MaskedRandom(cfg.env, seed), **kw)
+    bound = throughput_bound(cfg.line, hours * 3600.0)
+    out = {
+        "models": [str(p) for p in paths],
+        "model": model.value if run_dir is not None else "given",
+        "episodes": episodes,
+        "hours": hours,
+        "seed": seed,
+        **learned.as_dict(),
+        "fifo_throughput_per_hour": fifo.throughput_per_hour.as_dict(),
+        "heuristic_throughput_per_hour": heuristic.throughput_per_hour.as_dict(),
+        "random_throughput_per_hour": random.throughput_per_hour.as_dict(),
+        "upper_bound_per_hour": bound.per_hour,
+    }
+    if run is not None:
+        atomic_write_text(run.root / f"evaluation_{model.value}.json", json.dumps(out, indent=2))
+    if json_out:
+        typer.echo(json.dumps(out))
+        return
+    typer.echo(f"{len(models)} model(s), {episodes} episode(s) of {hours:g} h, seeds {seed}..{seed + episodes - 1}")
+    typer.echo(f"learned    {learned.throughput_per_hour} parts/h")
+    for i, (a, inv, blk) in enumerate(
+        zip(learned.actions_per_hour, learned.invalid_per_hour, learned.blocked_fraction, strict=True)
+    ):
+        typer.echo(f"  loader {i + 1}: {a:.0f} actions/h, {inv:.1f} invalid/h, blocked {100 * blk:.1f}% of the time")
+    typer.echo(f"fifo       {fifo.throughput_per_hour}")
+    typer.echo(f"heuristic  {heuristic.throughput_per_hour}")
+    typer.echo(f"random     {random.throughput_per_hour} (masked)")
+    typer.echo(f"bound      {bound.per_hour:.1f} ({bound.binding})")
+
+
 def main() -> None:  # pragma: no cover - console entry
     try:
         app()

@@ -8,13 +8,27 @@ processing times and failures.
 
 from __future__ import annotations
 
+import json
+import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from gantry_sb3.presets import ConfigError
+from gantry_sb3.restrictions import ActionRules
 from gantry_sb3.sim import Controller, Line, LineConfig, LineStats
 from gantry_sb3.stats import Summary, summarize
-from gantry_sb3.wrappers import EnvConfig, ModelCoPlayer
+from gantry_sb3.wrappers import EnvConfig, ModelCoPlayer, global_observation, make_observation
+
+# Which algorithm saved a zip, from the module of its policy class.
+_POLICY_MODULES = {
+    "gantry_sb3.dqn": "dqn",
+    "stable_baselines3.dqn.policies": "sb3-dqn",
+    "sb3_contrib.common.maskable.policies": "maskable-ppo",
+}
 
 
 class PerLoader:
@@ -82,3 +96,117 @@ def evaluate_models(
     """Greedy, masked play of one model per loader."""
     players = [ModelCoPlayer(m, i, env_config, deterministic=True) for i, m in enumerate(models)]
     return run_episodes(line_config, PerLoader(players), episodes, hours, seed)
+
+
+class MaskedRandom:
+    """Uniformly random among the actions a loader's restrictions allow (a learner's floor)."""
+
+    def __init__(self, env_config: EnvConfig, seed: int = 0) -> None:
+        self.env_config = env_config
+        self._rng = np.random.default_rng(seed)
+        self._line: Line | None = None
+        self._rules: list[ActionRules] = []
+
+    def reset(self, line: Line) -> None:
+        if line is not self._line:
+            self._line = line
+            self._rules = [ActionRules(line, i, self.env_config.restrictions) for i in range(line.n_loaders)]
+
+    def decide(self, line: Line, loader: int) -> int:
+        self.reset(line)
+        rules = self._rules[loader]
+        rules.update()
+        allowed = np.flatnonzero(rules.mask)
+        return rules.actions.to_global[int(allowed[self._rng.integers(len(allowed))])]
+
+
+class GlobalModelController:
+    """A single-agent (global view) model deciding for every loader, greedy and masked.
+
+    Builds exactly what :class:`~gantry_sb3.wrappers.GlobalView` shows its agent, but on any
+    line, so it runs on the same seeds as the other controllers.
+    """
+
+    def __init__(self, model: Any, env_config: EnvConfig) -> None:
+        self.model = model
+        self.env_config = env_config
+        self._line: Line | None = None
+
+    def reset(self, line: Line) -> None:
+        if line is self._line:
+            return
+        self._line = line
+        self._obs = global_observation(line)
+        self._rules = [ActionRules(line, i, self.env_config.restrictions) for i in range(line.n_loaders)]
+        self._who = np.eye(line.n_loaders, dtype=np.float32)
+        self._mask = np.zeros(line.actions.n, dtype=bool)
+
+    def decide(self, line: Line, loader: int) -> int:
+        self.reset(line)
+        rules = self._rules[loader]
+        rules.update()
+        self._mask.fill(False)
+        self._mask[np.asarray(rules.actions.to_global)] = rules.mask
+        obs = np.concatenate((self._obs.build(), self._who[loader]))
+        action, _ = self.model.predict(obs, deterministic=True, action_masks=self._mask.copy())
+        return int(np.asarray(action).item())
+
+
+def zip_algo(path: Path) -> str:
+    """The algorithm that saved an SB3 zip; ConfigError for a missing or corrupt file."""
+    if not path.is_file():
+        raise ConfigError(f"model {path} does not exist")
+    try:
+        with zipfile.ZipFile(path) as z:
+            data = json.loads(z.read("data"))
+        module = data["policy_class"]["__module__"]
+    except (zipfile.BadZipFile, KeyError, ValueError) as exc:
+        raise ConfigError(f"model {path} is not a readable SB3 zip ({exc})") from exc
+    if module not in _POLICY_MODULES:
+        raise ConfigError(f"model {path}: unknown policy class module {module!r}")
+    return _POLICY_MODULES[module]
+
+
+def load_agent(path: Path) -> Any:
+    """Load a zip with the class that saved it."""
+    from gantry_sb3.learning.models import load_model
+
+    algo = zip_algo(path)
+    try:
+        return load_model(algo, path)
+    except Exception as exc:  # SB3 raises many kinds on a damaged zip
+        raise ConfigError(f"model {path} could not be loaded: {exc}") from exc
+
+
+def check_spaces(models: Sequence[Any], line_config: LineConfig, env_config: EnvConfig, sarl: bool) -> None:
+    """Each model's spaces must fit its loader on this line: say which agent and which sizes."""
+    line = Line(line_config, 0)
+    if sarl:
+        if len(models) != 1:
+            raise ConfigError(f"a single-agent run has one model, got {len(models)}")
+        want_obs = global_observation(line).size + line.n_loaders
+        want_act = line.actions.n
+        wants = [(want_obs, want_act)]
+    else:
+        if len(models) != line.n_loaders:
+            raise ConfigError(f"{len(models)} model(s) for a line with {line.n_loaders} loaders")
+        wants = []
+        for i in range(line.n_loaders):
+            obs = make_observation(env_config.observation, line, i)
+            wants.append((obs.size, ActionRules(line, i, env_config.restrictions).actions.n))
+    for i, (model, (n_obs, n_act)) in enumerate(zip(models, wants, strict=True)):
+        got_obs = int(np.prod(model.observation_space.shape))
+        got_act = int(model.action_space.n)
+        if (got_obs, got_act) != (n_obs, n_act):
+            raise ConfigError(
+                f"agent {i}: model has {got_obs} observations and {got_act} actions, "
+                f"the line's loader {i + 1} needs {n_obs} and {n_act}"
+            )
+
+
+def evaluate_agents(
+    models: Sequence[Any], line_config: LineConfig, env_config: EnvConfig, sarl: bool, **kw: Any
+) -> Evaluation:
+    if sarl:
+        return run_episodes(line_config, GlobalModelController(models[0], env_config), **kw)
+    return evaluate_models(models, line_config, env_config, **kw)

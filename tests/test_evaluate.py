@@ -1,0 +1,184 @@
+"""`gantry-sb3 evaluate`, the baselines and the upper bound."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from typer.testing import CliRunner
+
+from gantry_sb3.bound import throughput_bound
+from gantry_sb3.cli import app
+from gantry_sb3.config import load_line_config
+from gantry_sb3.evaluation import MaskedRandom, run_episodes
+from gantry_sb3.learning.config import load_run_config
+from gantry_sb3.learning.rundir import RunDirectory
+from gantry_sb3.learning.trainer import Trainer
+from gantry_sb3.presets import preset_names
+from gantry_sb3.sim import (
+    FifoController,
+    HeuristicController,
+    LineConfig,
+    LoaderConfig,
+    RandomController,
+)
+from gantry_sb3.wrappers import EnvConfig
+
+runner = CliRunner()
+
+TINY = {
+    "env": {"episode_minutes": 2.0},
+    "agent": {"learning_starts": 100, "buffer_size": 5_000},
+    "training": {"episodes": 3, "best_window": 2},
+}
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    out = {}
+    for mode in ("threaded", "alternating"):
+        over = {k: dict(v) for k, v in TINY.items()}
+        over["training"]["mode"] = mode
+        run = RunDirectory(tmp_path_factory.mktemp(mode) / "run")
+        run.create()
+        Trainer(load_run_config("exp2-restricted", overrides=over), run).run()
+        out[mode] = run.root
+    return out
+
+
+def invoke(*args: str) -> tuple[int, str, str]:
+    res = runner.invoke(app, list(args))
+    return res.exit_code, res.stdout, res.stderr
+
+
+@pytest.mark.parametrize("mode", ["threaded", "alternating"])
+def test_evaluate_run_directory_json(runs: dict[str, Path], mode: str) -> None:
+    code, out, err = invoke(
+        "evaluate", str(runs[mode]), "--episodes", "2", "--hours", "0.5", "--json"
+    )
+    assert code == 0, err
+    d = json.loads(out)
+    assert set(d["throughput_per_hour"]) >= {"mean", "ci95", "min", "max"}
+    assert len(d["actions_per_hour"]) == 2 and all(a > 0 for a in d["actions_per_hour"])
+    assert d["fifo_throughput_per_hour"]["mean"] > 100
+    assert d["upper_bound_per_hour"] >= d["fifo_throughput_per_hour"]["max"]
+    assert d["throughput_per_hour"]["max"] <= d["upper_bound_per_hour"]
+    saved = json.loads((runs[mode] / "evaluation_best.json").read_text())
+    assert saved["throughput_per_hour"] == d["throughput_per_hour"]
+
+
+def test_evaluate_zips_by_path(runs: dict[str, Path]) -> None:
+    root = runs["threaded"]
+    code, out, err = invoke(
+        "evaluate", "--agent", str(root / "agent_0/final.zip"), "--agent", str(root / "agent_1/final.zip"),
+        "-p", "exp2-restricted", "--episodes", "1", "--hours", "0.5", "--json",
+    )  # fmt: skip
+    assert code == 0, err
+    assert json.loads(out)["model"] == "given"
+
+
+def _one_line_error(code: int, err: str, *needles: str) -> None:
+    assert code != 0
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), err
+    for n in needles:
+        assert n in lines[0], err
+
+
+def test_evaluate_errors(runs: dict[str, Path], tmp_path: Path) -> None:
+    root = runs["threaded"]
+    _one_line_error(*invoke("evaluate", str(tmp_path / "nothing"))[::2], "not a run directory")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    shutil.copy(root / "config.yaml", empty / "config.yaml")
+    _one_line_error(*invoke("evaluate", str(empty))[::2], "has no best models")
+    _one_line_error(
+        *invoke("evaluate", "--agent", str(tmp_path / "x.zip"), "--agent", "y.zip")[::2],
+        "does not exist",
+    )
+    bad = tmp_path / "bad.zip"
+    bad.write_text("not a zip")
+    _one_line_error(
+        *invoke("evaluate", "--agent", str(bad), "--agent", str(bad))[::2], "not a readable SB3 zip"
+    )
+    code, _out, err = invoke("evaluate", str(root), "-p", "exp6-five-steps", "--episodes", "1")
+    _one_line_error(code, err, "agent 0", "observations", "needs")
+    _one_line_error(*invoke("evaluate")[::2], "run directory or --agent")
+
+
+def test_evaluate_single_agent_run(tmp_path: Path) -> None:
+    over = {k: dict(v) for k, v in TINY.items()}
+    over["training"]["sarl"] = True
+    run = RunDirectory(tmp_path / "sarl")
+    run.create()
+    Trainer(load_run_config("exp2-restricted", overrides=over), run).run()
+    code, out, err = invoke(
+        "evaluate", str(run.root), "--episodes", "1", "--hours", "0.5", "--json"
+    )
+    assert code == 0, err
+    assert len(json.loads(out)["actions_per_hour"]) == 2
+
+
+def _line(steps: int, machines: int, loaders: int, failures: bool, spread: float) -> LineConfig:
+    names = LineConfig(
+        steps=steps,
+        machines_per_step=machines,
+        loaders=[LoaderConfig(area=("Conveyor_In", "Conveyor_Out"))],
+    ).station_names
+    n = len(names)
+    # Contiguous areas overlapping by one station, covering the track.
+    cuts = [round(k * (n - 1) / loaders) for k in range(loaders + 1)]
+    areas = [
+        (names[max(cuts[k] - (1 if k else 0), k)], names[min(cuts[k + 1], n - loaders + k)])
+        for k in range(loaders)
+    ]
+    return LineConfig(
+        steps=steps,
+        machines_per_step=machines,
+        processing_spread=spread,
+        arrival_interval=(6.0, 14.0) if spread else 10.0,
+        failures={"enabled": failures, "mtbf": 60.0, "mttr": 20.0},
+        loaders=[LoaderConfig(area=a) for a in areas],
+    )
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    steps=st.integers(1, 4),
+    machines=st.integers(1, 3),
+    loaders=st.integers(1, 3),
+    failures=st.booleans(),
+    spread=st.sampled_from([0.0, 3.0]),
+    seed=st.integers(0, 10_000),
+    hours=st.sampled_from([0.1, 0.5, 1.0]),
+)
+def test_no_controller_exceeds_the_bound(
+    steps: int, machines: int, loaders: int, failures: bool, spread: float, seed: int, hours: float
+) -> None:
+    try:
+        cfg = _line(steps, machines, loaders, failures, spread)
+    except ValueError:
+        return  # too many loaders for so short a line
+    bound = throughput_bound(cfg, hours * 3600)
+    for controller in (
+        FifoController(),
+        HeuristicController(),
+        RandomController(seed),
+        MaskedRandom(EnvConfig(), seed),
+    ):
+        ev = run_episodes(cfg, controller, episodes=2, hours=hours, seed=seed)
+        assert ev.throughput_per_hour.max <= bound.per_hour + 1e-9, (type(controller).__name__, cfg)
+        assert max(e.finished for e in ev.episodes) <= bound.max_finished + 1e-9
+
+
+@pytest.mark.parametrize("name", preset_names())
+def test_bound_holds_on_presets(name: str) -> None:
+    cfg = load_line_config(name)
+    bound = throughput_bound(cfg, 7200)
+    for controller in (FifoController(), HeuristicController()):
+        ev = run_episodes(cfg, controller, episodes=3, hours=2.0, seed=0)
+        assert 0 < ev.throughput_per_hour.max <= bound.per_hour
