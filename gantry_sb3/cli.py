@@ -6,7 +6,7 @@ import json
 import sys
 from enum import Enum
 from pathlib import Path
-from typing import Annotated, NoReturn
+from typing import Annotated, Any, NoReturn
 
 import typer
 
@@ -135,6 +135,22 @@ def bound(
 
 
 AGENT_PRESETS = {1: "sarl-1-loader", 2: "exp2-restricted", 3: "three-loaders-4x2"}
+DEFAULT_EPISODES = 1200  # `train --agents N`: minutes on a laptop; ε reaches its floor by ~1000
+
+
+def scale_budget(cfg: Any, budget: float, episodes: int) -> Any:
+    """Scale the episode count, and the ε decay with it (ε reaches its floor at the same point)."""
+    n = max(1, round(episodes * budget))
+    agent = cfg.agent
+    note = ""
+    if agent.epsilon_decay is not None:
+        decay = agent.epsilon_decay ** (1.0 / budget) if budget < 1 else agent.epsilon_decay
+        agent = agent.model_copy(update={"epsilon_decay": min(decay, 0.999999)})
+        note = f", ε decay {cfg.agent.epsilon_decay:g} -> {agent.epsilon_decay:.5f}"
+    typer.echo(f"budget {budget:g}: {n} episodes instead of {episodes}{note}")
+    return cfg.model_copy(
+        update={"agent": agent, "training": cfg.training.model_copy(update={"episodes": n})}
+    )
 
 
 class Mode(str, Enum):
@@ -227,11 +243,20 @@ def train(
             if agents is not None and len(cfg.line.loaders) != agents:
                 fail(f"--agents {agents} but the line has {len(cfg.line.loaders)} loaders")
             n_episodes = episodes if episodes is not None else cfg.training.episodes
-            if budget is not None:
-                n_episodes = max(1, round(n_episodes * budget))
+            if (
+                agents is not None
+                and preset == AGENT_PRESETS.get(agents)
+                and episodes is None
+                and budget is None
+            ):
+                n_episodes = DEFAULT_EPISODES
                 typer.echo(
-                    f"budget {budget:g}: {n_episodes} episodes instead of {cfg.training.episodes}"
+                    f"default budget: {n_episodes} episodes (the study: {cfg.training.episodes}; "
+                    f"--episodes {cfg.training.episodes} for the full run)"
                 )
+            if budget is not None:
+                cfg = scale_budget(cfg, budget, n_episodes)
+                n_episodes = cfg.training.episodes
             cfg = cfg.model_copy(
                 update={"training": cfg.training.model_copy(update={"episodes": n_episodes})}
             )
@@ -299,9 +324,12 @@ class Which(str, Enum):
 
 @app.command()
 def evaluate(
-    run_dir: Annotated[Path | None, typer.Argument(help="a run directory written by `train`")] = None,
+    run_dir: Annotated[
+        Path | None, typer.Argument(help="a run directory written by `train`")
+    ] = None,
     agent: Annotated[
-        list[Path] | None, typer.Option("--agent", help="a model zip, once per loader (left to right)")
+        list[Path] | None,
+        typer.Option("--agent", help="a model zip, once per loader (left to right)"),
     ] = None,
     model: Annotated[Which, typer.Option(help="which saved model of the run")] = Which.best,
     episodes: Annotated[int, typer.Option(min=1)] = 100,
@@ -374,12 +402,21 @@ def evaluate(
     if json_out:
         typer.echo(json.dumps(out))
         return
-    typer.echo(f"{len(models)} model(s), {episodes} episode(s) of {hours:g} h, seeds {seed}..{seed + episodes - 1}")
+    typer.echo(
+        f"{len(models)} model(s), {episodes} episode(s) of {hours:g} h, seeds {seed}..{seed + episodes - 1}"
+    )
     typer.echo(f"learned    {learned.throughput_per_hour} parts/h")
     for i, (a, inv, blk) in enumerate(
-        zip(learned.actions_per_hour, learned.invalid_per_hour, learned.blocked_fraction, strict=True)
+        zip(
+            learned.actions_per_hour,
+            learned.invalid_per_hour,
+            learned.blocked_fraction,
+            strict=True,
+        )
     ):
-        typer.echo(f"  loader {i + 1}: {a:.0f} actions/h, {inv:.1f} invalid/h, blocked {100 * blk:.1f}% of the time")
+        typer.echo(
+            f"  loader {i + 1}: {a:.0f} actions/h, {inv:.1f} invalid/h, blocked {100 * blk:.1f}% of the time"
+        )
     typer.echo(f"fifo       {fifo.throughput_per_hour}")
     typer.echo(f"heuristic  {heuristic.throughput_per_hour}")
     typer.echo(f"random     {random.throughput_per_hour} (masked)")

@@ -1,7 +1,14 @@
-description: "Study exp. 2: 3x2 line, restricted work areas (loader 1 Conveyor_In..Station_D, loader 2 Station_C..Conveyor_Out)"
+description: "Study exp. 2: restricted work areas (loader 1 Conveyor_In..Station_D, loader 2 Station_C..Conveyor_Out), restriction 12 on"
 line:
   steps: 3
   machines_per_step: 2
   loaders:
     - {area: [Conveyor_In, Station_D]}
     - {area: [Station_C, Conveyor_Out]}
+env:
+  episode_minutes: 20
+  restrictions: {enabled: [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12]}
+agent:
+  epsilon_decay: 0.99311
+training:
+  episodes: 2500

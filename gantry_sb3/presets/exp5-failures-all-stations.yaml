@@ -6,3 +6,9 @@ line:
   loaders:
     - {area: [Conveyor_In, Station_F]}
     - {area: [Station_A, Conveyor_Out]}
+env:
+  episode_minutes: 20
+agent:
+  epsilon_decay: 0.99311
+training:
+  episodes: 2500

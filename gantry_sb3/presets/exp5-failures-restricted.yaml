@@ -1,4 +1,4 @@
-description: "Study exp. 5: exp2 (restricted areas) with machine failures (MTBF 270 s, MTTR 30 s, Erlang k=2)"
+description: "Study exp. 5: exp2 (restricted areas) with machine failures"
 line:
   steps: 3
   machines_per_step: 2
@@ -6,3 +6,10 @@ line:
   loaders:
     - {area: [Conveyor_In, Station_D]}
     - {area: [Station_C, Conveyor_Out]}
+env:
+  episode_minutes: 20
+  restrictions: {enabled: [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12]}
+agent:
+  epsilon_decay: 0.99311
+training:
+  episodes: 2500

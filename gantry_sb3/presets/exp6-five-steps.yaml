@@ -5,3 +5,9 @@ line:
   loaders:
     - {area: [Conveyor_In, Station_F]}
     - {area: [Station_E, Conveyor_Out]}
+env:
+  episode_minutes: 20
+agent:
+  epsilon_decay: 0.99311
+training:
+  episodes: 2500

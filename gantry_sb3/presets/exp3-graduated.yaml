@@ -1,0 +1,15 @@
+description: "Study exp. 3: exp2 with the graduated reward"
+line:
+  steps: 3
+  machines_per_step: 2
+  loaders:
+    - {area: [Conveyor_In, Station_D]}
+    - {area: [Station_C, Conveyor_Out]}
+env:
+  episode_minutes: 20
+  restrictions: {enabled: [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12]}
+  rewards: {function: graduated}
+agent:
+  epsilon_decay: 0.99311
+training:
+  episodes: 2500

@@ -1,0 +1,16 @@
+description: "Study exp. 5: exp4 (drive penalty) with machine failures"
+line:
+  steps: 3
+  machines_per_step: 2
+  failures: {enabled: true, mtbf: 270, mttr: 30, erlang_k: 2}
+  loaders:
+    - {area: [Conveyor_In, Station_D]}
+    - {area: [Station_C, Conveyor_Out]}
+env:
+  episode_minutes: 20
+  restrictions: {enabled: [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12]}
+  rewards: {function: graduated, drive_penalty: consecutive}
+agent:
+  epsilon_decay: 0.99311
+training:
+  episodes: 2500

@@ -1,0 +1,16 @@
+description: "Study exp. 5: the two-loader single-agent reference with machine failures"
+line:
+  steps: 3
+  machines_per_step: 2
+  failures: {enabled: true, mtbf: 270, mttr: 30, erlang_k: 2}
+  loaders:
+    - {area: [Conveyor_In, Station_F]}
+    - {area: [Station_A, Conveyor_Out]}
+env:
+  episode_minutes: 20
+agent:
+  epsilon_decay: 0.99977
+  duration_discount: false
+training:
+  episodes: 40000
+  sarl: true
