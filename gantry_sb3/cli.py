@@ -423,6 +423,17 @@ def evaluate(
     typer.echo(f"bound      {bound.per_hour:.1f} ({bound.binding})")
 
 
+def _register_optional_commands() -> None:
+    from gantry_sb3.plots import plot_command
+
+    app.command("plot", help="Write PNG figures of runs: training curve, deliveries, actions.")(
+        plot_command
+    )
+
+
+_register_optional_commands()
+
+
 def main() -> None:  # pragma: no cover - console entry
     try:
         app()
