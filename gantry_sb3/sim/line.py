@@ -122,6 +122,9 @@ class Completion:
 
 
 _FIRST = Completion(-1, Kind.IDLE, 0.0, False, RewardType.NONE, -1, 0.0, True)
+# Enum members by value: indexing a tuple is several times cheaper than calling the enum.
+_KIND_OF = (Kind.DRIVE, Kind.LOAD, Kind.UNLOAD, Kind.WAIT)
+_REWARD_OF = tuple(RewardType)
 
 
 class _Loader:
@@ -423,8 +426,8 @@ class Line:
                 ld.pending = False
                 if ld.action >= 0:
                     self.completion[i] = Completion(
-                        ld.action, Kind(ld.kind), self.time - ld.t_start, ld.was_blocked,
-                        RewardType(ld.rtype), ld.rstep, self.time - ld.last_request, ld.valid,
+                        ld.action, _KIND_OF[ld.kind], self.time - ld.t_start, ld.was_blocked,
+                        _REWARD_OF[ld.rtype], ld.rstep, self.time - ld.last_request, ld.valid,
                     )  # fmt: skip
                 ld.kind = IDLE
                 ld.last_request = self.time
