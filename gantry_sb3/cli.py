@@ -33,6 +33,15 @@ ConfigOpt = Annotated[Path | None, typer.Option("--config", "-c", help="YAML con
 JsonOpt = Annotated[bool, typer.Option("--json", help="print one JSON object")]
 
 
+def _line_config(preset: str | None, config: Path | None) -> Any:
+    from gantry_sb3.config import load_line_config
+
+    try:
+        return load_line_config(preset, config)
+    except ConfigError as exc:
+        fail(str(exc))
+
+
 class Policy(str, Enum):
     fifo = "fifo"
     heuristic = "heuristic"
@@ -59,14 +68,10 @@ def simulate(
     json_out: JsonOpt = False,
 ) -> None:
     """Run a hand-written controller on a line and report throughput."""
-    from gantry_sb3.config import load_line_config
     from gantry_sb3.sim import FifoController, HeuristicController, Line, RandomController
     from gantry_sb3.stats import summarize
 
-    try:
-        cfg = load_line_config(preset, config)
-    except ConfigError as exc:
-        fail(str(exc))
+    cfg = _line_config(preset, config)
     line = Line(cfg, seed=seed)
     results = []
     for ep in range(episodes):
@@ -119,12 +124,8 @@ def bound(
 ) -> None:
     """Upper bound on a line's throughput (arrivals, machines, loaders); see gantry_sb3.bound."""
     from gantry_sb3.bound import throughput_bound
-    from gantry_sb3.config import load_line_config
 
-    try:
-        cfg = load_line_config(preset, config)
-    except ConfigError as exc:
-        fail(str(exc))
+    cfg = _line_config(preset, config)
     b = throughput_bound(cfg, hours * 3600.0)
     if json_out:
         typer.echo(json.dumps(b.as_dict()))

@@ -41,44 +41,42 @@ def build_model(
     tb = str(tensorboard_log) if tensorboard_log is not None else None
     policy_kwargs: dict[str, Any] = {"net_arch": list(agent.net_arch)}
     common = {"seed": seed, "tensorboard_log": tb, "device": "cpu", "verbose": 0}
+    replay = {
+        "learning_rate": agent.learning_rate,
+        "buffer_size": agent.buffer_size,
+        "learning_starts": agent.learning_starts,
+        "batch_size": agent.batch_size,
+        "gamma": agent.gamma,
+        "exploration_fraction": agent.exploration_fraction,
+        "exploration_final_eps": agent.epsilon_min,
+        "policy_kwargs": policy_kwargs,
+    }
     if agent.algo == "dqn":
         study_cadence = agent.gradient_step_prob is not None
         return MaskedDQN(
             "MlpPolicy",
             env,
-            learning_rate=agent.learning_rate,
-            buffer_size=agent.buffer_size,
-            learning_starts=agent.learning_starts,
-            batch_size=agent.batch_size,
-            gamma=agent.gamma,
             train_freq=1 if study_cadence else agent.train_freq,
             gradient_steps=1,
             penalty=penalty,
-            duration_discount=agent.duration_discount if duration_discount is None else duration_discount,
+            duration_discount=agent.duration_discount
+            if duration_discount is None
+            else duration_discount,
             gradient_step_prob=agent.gradient_step_prob,
             target_update_episodes=agent.target_update_episodes,
             exploration_decay=agent.epsilon_decay,
-            exploration_fraction=agent.exploration_fraction,
-            exploration_final_eps=agent.epsilon_min,
             fast_inference=agent.fast_inference,
-            policy_kwargs=policy_kwargs,
+            **replay,
             **common,
         )
     if agent.algo == "sb3-dqn":
         return DQN(
             "MlpPolicy",
             env,
-            learning_rate=agent.learning_rate,
-            buffer_size=agent.buffer_size,
-            learning_starts=agent.learning_starts,
-            batch_size=agent.batch_size,
-            gamma=agent.gamma,
             train_freq=agent.train_freq,
             gradient_steps=1,
             target_update_interval=SB3_DQN_TARGET_UPDATE_STEPS,
-            exploration_fraction=agent.exploration_fraction,
-            exploration_final_eps=agent.epsilon_min,
-            policy_kwargs=policy_kwargs,
+            **replay,
             **common,
         )
     from sb3_contrib import MaskablePPO
