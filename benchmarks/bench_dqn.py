@@ -117,8 +117,7 @@ def make_plain_dqn(**kwargs: Any) -> DQN:
         target_update_interval=1_000,
         exploration_initial_eps=0.05,
         exploration_final_eps=0.05,
-        **COMMON,
-        **kwargs,
+        **{**COMMON, **kwargs},
     )
 
 
@@ -129,8 +128,7 @@ def make_masked_dqn(**kwargs: Any) -> MaskedDQN:
         make_env(),
         exploration_initial_eps=0.05,
         exploration_decay=1.0,
-        **COMMON,
-        **kwargs,
+        **{**COMMON, **kwargs},
     )
 
 

@@ -19,6 +19,7 @@ from hypothesis.extra import numpy as hnp
 from sb3_contrib.common.maskable.callbacks import MaskableEvalCallback
 from sb3_contrib.common.maskable.evaluation import evaluate_policy
 from stable_baselines3 import DQN
+from stable_baselines3.common.evaluation import evaluate_policy as sb3_evaluate_policy
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
@@ -655,6 +656,7 @@ def test_cartpole_identical_to_sb3_dqn() -> None:
 
 @pytest.mark.slow
 def test_cartpole_learns_like_sb3_dqn() -> None:
+    """rl-zoo's CartPole DQN settings (64x64 net, 30k steps): ~3 min on 2 cores."""
     kwargs: dict[str, Any] = {
         "learning_rate": 2.3e-3,
         "buffer_size": 100_000,
@@ -665,10 +667,10 @@ def test_cartpole_learns_like_sb3_dqn() -> None:
         "target_update_interval": 10,
         "exploration_fraction": 0.16,
         "exploration_final_eps": 0.04,
-        "policy_kwargs": {"net_arch": [256, 256]},
+        "policy_kwargs": {"net_arch": [64, 64]},
     }
     means: dict[str, list[float]] = {"ours": [], "sb3": []}
-    for seed in range(3):
+    for seed in range(4):
         for name, model in (
             (
                 "ours",
@@ -678,19 +680,12 @@ def test_cartpole_learns_like_sb3_dqn() -> None:
             ),
             ("sb3", DQN("MlpPolicy", gym.make("CartPole-v1"), seed=seed, **kwargs)),
         ):
-            model.learn(50_000)
-            rewards = []
-            env = gym.make("CartPole-v1")
-            for episode in range(10):
-                obs, _ = env.reset(seed=1_000 + episode)
-                done, total = False, 0.0
-                while not done:
-                    obs, reward, terminated, truncated, _ = env.step(
-                        int(model.predict(obs, deterministic=True)[0])
-                    )
-                    total, done = total + float(reward), terminated or truncated
-                rewards.append(total)
-            means[name].append(float(np.mean(rewards)))
-    print(means)
-    assert np.mean(means["ours"]) > 150 and np.mean(means["sb3"]) > 150
-    assert abs(np.mean(means["ours"]) - np.mean(means["sb3"])) < 100
+            model.learn(30_000)
+            mean, _ = sb3_evaluate_policy(
+                model, Monitor(gym.make("CartPole-v1")), n_eval_episodes=10
+            )
+            means[name].append(float(mean))
+    print(means)  # seen: ours [176, 103, 500, 500], sb3 [168, 334, 500, 500]
+    # Seed-to-seed spread is large (100 to 500): both must learn, and agree within it
+    assert np.mean(means["ours"]) > 200 and np.mean(means["sb3"]) > 200
+    assert abs(np.mean(means["ours"]) - np.mean(means["sb3"])) < 150
