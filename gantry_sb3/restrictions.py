@@ -20,6 +20,9 @@ area's stations, its neighbours' positions) and can be switched on or off
      from D, E, F): the neighbour would block the drive
   12 load a workpiece whose next step lies outside the work area (the loader could never
      unload it)
+  13 (ours, off by default) drive towards a neighbour that is blocked by this loader: a
+     head-on drive the line's deadlock rule would cut short; a greedy policy that keeps
+     choosing it can hold both loaders forever
 
 No rule concerns waiting, so wait stays allowed and the mask is never empty.
 
@@ -58,13 +61,14 @@ class Restriction(IntEnum):
     DRIVE_TO_OWN_STATION = 10
     DRIVE_BEHIND_NEIGHBOUR = 11
     LOAD_NEXT_STEP_OUTSIDE_AREA = 12
+    DRIVE_INTO_BLOCKED_NEIGHBOUR = 13
 
 
 DEFAULT_RESTRICTIONS: tuple[int, ...] = tuple(range(1, 12))
 
 
 class RestrictionConfig(BaseModel):
-    """Which restrictions are on (rule numbers 1-12, see the module docstring)."""
+    """Which restrictions are on (rule numbers 1-13, see the module docstring)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -76,7 +80,7 @@ class RestrictionConfig(BaseModel):
     def _known_rules(cls, v: tuple[int, ...]) -> tuple[int, ...]:
         unknown = [r for r in v if r not in Restriction._value2member_map_]
         if unknown:
-            raise ValueError(f"unknown restriction(s) {unknown}; rules are numbered 1-12")
+            raise ValueError(f"unknown restriction(s) {unknown}; rules are numbered 1-13")
         return tuple(sorted(set(v)))
 
 
@@ -125,7 +129,7 @@ class ActionRules:
         self.line = line
         self.loader = loader
         self.actions = acts = LocalActions(line, loader)
-        on = [False] * 13
+        on = [False] * (len(Restriction) + 1)
         for r in self.config.enabled:
             on[r] = True
         self._on = on
@@ -181,6 +185,12 @@ class ActionRules:
                 p = line.loader_pos(self._left)
                 if p > lo:
                     m[0 : p - lo] = False
+        if on[13]:
+            me = self.loader
+            if self._right >= 0 and line.blocked_by(self._right) == me:
+                m[pos + 1 - lo : acts.n_drives] = False
+            if self._left >= 0 and line.blocked_by(self._left) == me:
+                m[0 : pos - lo] = False
         # load
         if pos == last:
             bad = on[4] or (on[1] and g >= 0)
@@ -268,6 +278,11 @@ class ActionRules:
             behind_left = self._left >= 0 and s < line.loader_pos(self._left)
             if behind_right or behind_left:
                 hits.append(R.DRIVE_BEHIND_NEIGHBOUR)
+            me = self.loader
+            towards_right = self._right >= 0 and s > pos and line.blocked_by(self._right) == me
+            towards_left = self._left >= 0 and s < pos and line.blocked_by(self._left) == me
+            if towards_right or towards_left:
+                hits.append(R.DRIVE_INTO_BLOCKED_NEIGHBOUR)
         elif action == acts.load:
             if g >= 0:
                 hits.append(R.LOAD_FULL_GRIPPER)

@@ -17,7 +17,15 @@ from hypothesis import strategies as st
 from gantry_sb3.presets import load_preset, preset_names
 from gantry_sb3.restrictions import ActionRules, Restriction, RestrictionConfig
 from gantry_sb3.rewards import RewardCalculator, RewardConfig
-from gantry_sb3.sim import Completion, FifoController, Kind, Line, LineConfig, RewardType
+from gantry_sb3.sim import (
+    Completion,
+    FifoController,
+    Kind,
+    Line,
+    LineConfig,
+    LoaderConfig,
+    RewardType,
+)
 from gantry_sb3.sim.line import EMPTY, FAILED, FINISHED, PROCESSING, WAIT
 from gantry_sb3.wrappers import (
     AgentView,
@@ -29,7 +37,7 @@ from gantry_sb3.wrappers import (
     run_threads,
 )
 
-ALL_RULES = RestrictionConfig(enabled=tuple(range(1, 13)))
+ALL_RULES = RestrictionConfig(enabled=tuple(range(1, 14)))
 CI, A, B, C, D, E, F, CO = range(8)  # stations of the 3x2 presets
 
 
@@ -376,7 +384,7 @@ def test_restriction_config_validation() -> None:
     assert RestrictionConfig().enabled == tuple(range(1, 12))
     assert RestrictionConfig(enabled=[12, 3, 3]).enabled == (3, 12)
     with pytest.raises(ValueError, match="unknown restriction"):
-        RestrictionConfig(enabled=(13,))
+        RestrictionConfig(enabled=(14,))
     with pytest.raises(ValueError):
         RestrictionConfig(bogus=1)  # type: ignore[call-arg]
 
@@ -387,7 +395,7 @@ PRESETS = preset_names()
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(name=st.sampled_from(PRESETS), seed=st.integers(0, 10_000), n=st.integers(0, 400))
 def test_masks_agree_with_simulator(name: str, seed: int, n: int) -> None:
-    """Random states: rules 1-10 allow only valid actions; valid ones are barred only by 5/11/12."""
+    """Random states: rules 1-10 allow only valid actions; valid ones are barred only by 5/11/12/13."""
     from gantry_sb3.sim import RandomController
 
     line = Line(preset(name), seed=seed)
@@ -419,6 +427,7 @@ def test_masks_agree_with_simulator(name: str, seed: int, n: int) -> None:
                 Restriction.LOAD_NEXT_STEP_OCCUPIED,
                 Restriction.LOAD_NEXT_STEP_OUTSIDE_AREA,
                 Restriction.DRIVE_BEHIND_NEIGHBOUR,
+                Restriction.DRIVE_INTO_BLOCKED_NEIGHBOUR,
             }
     assert full.mask[acts.wait] and full.explore.any() and (full.explore <= full.mask).all()
 
@@ -908,3 +917,30 @@ def test_maskable_ppo_beats_random_masked_policy() -> None:
     learned = masked_throughput(test_view, trained)
     random = masked_throughput(test_view, lambda obs, mask: sample(mask, rng))
     assert learned > max(3 * random, 50.0), (learned, random)
+
+
+def test_rule_13_bars_driving_into_a_neighbour_blocked_by_us() -> None:
+    cfg = LineConfig(
+        loaders=[
+            LoaderConfig(area=("Conveyor_In", "Station_F"), start="Station_A"),
+            LoaderConfig(area=("Station_A", "Conveyor_Out"), start="Station_C"),
+        ]
+    )
+    line = Line(cfg, 0)
+    assert line.next_request() == 0
+    line.apply(0, line.actions.wait)
+    assert line.next_request() == 1
+    line.apply(1, A)  # loader 2 heads for Station_A, where loader 1 stands
+    while not line.loader_blocked(1):
+        i = line.next_request()
+        line.apply(i, line.actions.wait)
+    assert line.blocked_by(1) == 0 and line.loader_pos(1) == B
+    with_13 = ActionRules(line, 0, RestrictionConfig(enabled=(10, 11, 13)))
+    without = ActionRules(line, 0, RestrictionConfig(enabled=(10, 11)))
+    with_13.update()
+    without.update()
+    drive = with_13.actions.to_local
+    assert without.mask[drive(B)] and not with_13.mask[drive(B)]
+    assert with_13.mask[drive(CI)]
+    assert Restriction.DRIVE_INTO_BLOCKED_NEIGHBOUR in with_13.violations(drive(B))
+    assert not with_13.violations(drive(CI))
