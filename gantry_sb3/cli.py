@@ -425,10 +425,15 @@ def evaluate(
 
 
 def _register_optional_commands() -> None:
+    # Defined in their own modules, which import this one lazily (no import cycle).
     from gantry_sb3.plots import plot_command
+    from gantry_sb3.sweep import sweep_command
 
     app.command("plot", help="Write PNG figures of runs: training curve, deliveries, actions.")(
         plot_command
+    )
+    app.command("sweep", help="Grid over seeds and config keys on Ray Tune; aggregated table.")(
+        sweep_command
     )
 
 
