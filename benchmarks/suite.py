@@ -17,6 +17,7 @@ import json
 import math
 import os
 import platform
+import re
 import subprocess
 import sys
 import time
@@ -72,13 +73,20 @@ ENTRIES = [
         "ablation",
         {"env": {"observation": "global"}},
     ),
+    Entry(
+        "ablation: all stations + rule 13",
+        "exp1-all-stations",
+        "ablation",
+        {"env": {"restrictions": {"enabled": [*range(1, 12), 13]}}},
+    ),
 ]
 QUICK = ["exp2-restricted", "sarl-1-loader"]
 
 
 def slug(e: Entry) -> str:
     extra = "-".join(f"{k}-{v}" for sec in e.overrides.values() for k, v in sec.items())
-    return (e.preset + ("-" + extra if extra else "")).replace("_", "-").replace(" ", "").lower()
+    raw = (e.preset + ("-" + extra if extra else "")).lower()
+    return re.sub(r"[^a-z0-9.]+", "-", raw).strip("-")
 
 
 def cli(*args: str) -> list[str]:
