@@ -17,7 +17,6 @@ from __future__ import annotations
 import threading
 import traceback
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -41,14 +40,6 @@ class TrainingError(RuntimeError):
 
 class TrainingInterrupted(KeyboardInterrupt):
     """Ctrl-C: the run was checkpointed and can be resumed."""
-
-
-@dataclass
-class Agents:
-    models: list[BaseAlgorithm]
-    envs: list[DummyVecEnv]
-    action_names: list[list[str]]
-    n_loaders: int
 
 
 def _vec(env: Any) -> DummyVecEnv:
@@ -153,7 +144,7 @@ class Trainer:
         torch.set_num_threads(1)  # tiny networks: threads only add contention
         t = self.cfg.training
         if t.sarl:
-            return self._run_single(GlobalView, sarl=True)
+            return self._run_single_agent()
         if t.mode == "threaded":
             return self._run_threaded()
         return self._run_alternating()
@@ -167,9 +158,12 @@ class Trainer:
             reset_num_timesteps=not self.resume,
         )
 
-    def _finish(self, recorder: EpisodeRecorder, interrupted: bool) -> EpisodeRecorder:
+    def _finish(
+        self, recorder: EpisodeRecorder, interrupted: bool, extra: dict[str, Any] | None = None
+    ) -> EpisodeRecorder:
+        """Checkpoint; then either raise TrainingInterrupted or save the final models."""
         if interrupted or not recorder.done:
-            recorder.checkpoint({"interrupted": True})
+            recorder.checkpoint({"interrupted": True, **(extra or {})})
             recorder.close()
             raise TrainingInterrupted(
                 f"stopped after episode {recorder.episode}; resume with "
@@ -180,11 +174,12 @@ class Trainer:
         recorder.close()
         return recorder
 
-    def _run_single(self, view_cls: type, sarl: bool) -> EpisodeRecorder:
+    def _run_single_agent(self) -> EpisodeRecorder:
+        """The single-agent reference: one model over the global view, γ per step as in the study."""
         cfg = self.cfg
-        view = view_cls(cfg.line, cfg.env, seed=self._line_seed())
+        view = GlobalView(cfg.line, cfg.env, seed=self._line_seed())
         env = _vec(view)
-        model = self._model(0, env, duration_discount=False if sarl else None)
+        model = self._model(0, env, duration_discount=False)
         recorder = self._recorder([model], view.n_loaders)
         cb = self._callback(0, recorder, view.action_names)
         try:
@@ -287,6 +282,4 @@ class Trainer:
                     turn += 1
         except KeyboardInterrupt:
             self.request_stop()
-        if not recorder.done:
-            recorder.checkpoint({"interrupted": True, "turn": turn})
-        return self._finish(recorder, self._stop.is_set() and not recorder.done)
+        return self._finish(recorder, self._stop.is_set() and not recorder.done, {"turn": turn})
