@@ -91,9 +91,18 @@ class SyntheticMaskedEnv(gym.Env):
         )
 
 
+ENV_KIND = "agent-view"
+
+
 def make_env() -> gym.Env:
-    """Env factory for the benchmark (the lead switches this to the real per-agent view)."""
-    return SyntheticMaskedEnv()
+    """The benchmark's env: loader 1's AgentView of the restricted 3x2 line (FIFO co-player),
+    or the synthetic masked env (``--env synthetic``), which isolates the learner's cost."""
+    if ENV_KIND == "synthetic":
+        return SyntheticMaskedEnv()
+    from gantry_sb3.config import load_line_config
+    from gantry_sb3.wrappers import SharedLine
+
+    return SharedLine(load_line_config("exp2-restricted"), seed=0).view(0)
 
 
 COMMON: dict[str, Any] = {
@@ -220,7 +229,11 @@ def main() -> None:
     parser.add_argument(
         "--threads", type=int, default=1, help="torch intra-op threads (0: torch default)"
     )
+    parser.add_argument("--env", choices=["agent-view", "synthetic"], default="agent-view")
     args = parser.parse_args()
+    global ENV_KIND
+    ENV_KIND = args.env
+    print(f"env: {ENV_KIND}")
     if args.threads > 0:
         th.set_num_threads(args.threads)
     print(f"torch {th.__version__}, {th.get_num_threads()} thread(s)")
