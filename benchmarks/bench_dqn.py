@@ -11,7 +11,7 @@ so nearly all decisions take the greedy path. Also times single predictions.
 
     python benchmarks/bench_dqn.py [--steps 10000] [--repeats 3] [--threads 1]
 
-``make_env()`` is the env factory: switch it to the real per-agent view when it exists.
+``make_env()`` is the env factory: the real per-agent view by default (``--env synthetic``).
 """
 
 from __future__ import annotations
@@ -26,6 +26,7 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3 import DQN
+from stable_baselines3.common.vec_env import VecEnv
 
 from gantry_sb3.dqn import ActionRestrictions, MaskedDQN
 
@@ -92,9 +93,10 @@ class SyntheticMaskedEnv(gym.Env):
 
 
 ENV_KIND = "agent-view"
+VEC = "view"
 
 
-def make_env() -> gym.Env:
+def make_env() -> gym.Env | VecEnv:
     """The benchmark's env: loader 1's AgentView of the restricted 3x2 line (FIFO co-player),
     or the synthetic masked env (``--env synthetic``), which isolates the learner's cost."""
     if ENV_KIND == "synthetic":
@@ -102,7 +104,12 @@ def make_env() -> gym.Env:
     from gantry_sb3.config import load_line_config
     from gantry_sb3.wrappers import SharedLine
 
-    return SharedLine(load_line_config("exp2-restricted"), seed=0).view(0)
+    view = SharedLine(load_line_config("exp2-restricted"), seed=0).view(0)
+    if VEC == "view":  # what the trainers use; both learners get the same VecEnv
+        from gantry_sb3.learning.vec_env import ViewVecEnv
+
+        return ViewVecEnv([lambda: view])
+    return view
 
 
 COMMON: dict[str, Any] = {
@@ -153,7 +160,8 @@ def time_call(fn: Callable[[], Any], n: int = 5_000) -> float:
 
 def time_predictions() -> None:
     plain, masked = make_plain_dqn(), make_masked_dqn()
-    obs, info = make_env().reset(seed=0)
+    env = make_env()
+    obs, info = (env.envs[0] if isinstance(env, VecEnv) else env).reset(seed=0)
     mask = info["action_mask"]
     obs_t = th.as_tensor(obs[None])
 
@@ -230,10 +238,13 @@ def main() -> None:
         "--threads", type=int, default=1, help="torch intra-op threads (0: torch default)"
     )
     parser.add_argument("--env", choices=["agent-view", "synthetic"], default="agent-view")
+    parser.add_argument(
+        "--vec", choices=["view", "dummy"], default="view", help="ViewVecEnv or SB3's DummyVecEnv"
+    )
     args = parser.parse_args()
-    global ENV_KIND
-    ENV_KIND = args.env
-    print(f"env: {ENV_KIND}")
+    global ENV_KIND, VEC
+    ENV_KIND, VEC = args.env, args.vec
+    print(f"env: {ENV_KIND}, vec env: {VEC if ENV_KIND == 'agent-view' else 'dummy'}")
     if args.threads > 0:
         th.set_num_threads(args.threads)
     print(f"torch {th.__version__}, {th.get_num_threads()} thread(s)")

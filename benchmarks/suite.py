@@ -18,6 +18,7 @@ import math
 import os
 import platform
 import re
+import shlex
 import subprocess
 import sys
 import time
@@ -220,7 +221,7 @@ def main() -> None:
             status = r.get("error") or f"best {fmt_tp(r['best']['throughput_per_hour'])}/h"
             print(f"{r['entry'].label} (seed {r['seed']}): {status}", flush=True)
     wall = time.perf_counter() - started
-    cmd = "python benchmarks/suite.py " + " ".join(sys.argv[1:])
+    cmd = "python benchmarks/suite.py " + shlex.join(sys.argv[1:])
     text = (
         "# Results\n\n"
         f"Produced by `{cmd}` on {time.strftime('%Y-%m-%d')}: {platform.machine()} "

@@ -28,6 +28,7 @@ from gantry_sb3.learning.config import RunConfig
 from gantry_sb3.learning.models import build_model, load_model
 from gantry_sb3.learning.recorder import AgentEpisodeCallback, EpisodeRecorder
 from gantry_sb3.learning.rundir import RunDirectory, atomic_write_text
+from gantry_sb3.learning.vec_env import ViewVecEnv
 from gantry_sb3.wrappers import AgentView, GlobalView, ModelCoPlayer, SharedLine
 
 # learn() runs until the episode budget stops it through the callback.
@@ -43,7 +44,7 @@ class TrainingInterrupted(KeyboardInterrupt):
 
 
 def _vec(env: Any) -> DummyVecEnv:
-    return DummyVecEnv([lambda: Monitor(env)])
+    return ViewVecEnv([lambda: Monitor(env)])
 
 
 class Trainer:

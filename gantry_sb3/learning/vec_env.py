@@ -1,0 +1,32 @@
+"""The VecEnv the trainers wrap each view in."""
+
+from __future__ import annotations
+
+from stable_baselines3.common.vec_env import DummyVecEnv
+from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
+
+
+class ViewVecEnv(DummyVecEnv):
+    """``DummyVecEnv`` without the per-step ``deepcopy`` of the info dicts.
+
+    SB3 copies the infos because an env might reuse and mutate its dicts. The project's views
+    build fresh dicts and arrays on every step, so the copy only costs time: about a sixth of a
+    decision's whole cost in MaskedDQN's learning loop (measured with cProfile).
+    """
+
+    def step_wait(self) -> VecEnvStepReturn:
+        for i, env in enumerate(self.envs):
+            obs, self.buf_rews[i], terminated, truncated, info = env.step(self.actions[i])
+            self.buf_dones[i] = terminated or truncated
+            info["TimeLimit.truncated"] = truncated and not terminated
+            if self.buf_dones[i]:
+                info["terminal_observation"] = obs
+                obs, self.reset_infos[i] = env.reset()
+            self.buf_infos[i] = info
+            self._save_obs(i, obs)
+        return (
+            self._obs_from_buf(),
+            self.buf_rews.copy(),
+            self.buf_dones.copy(),
+            list(self.buf_infos),
+        )
