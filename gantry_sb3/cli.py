@@ -6,11 +6,16 @@ import json
 import sys
 from enum import Enum
 from pathlib import Path
-from typing import Annotated, Any, NoReturn
+from typing import TYPE_CHECKING, Annotated, NoReturn
 
 import typer
 
 from gantry_sb3.presets import ConfigError
+
+if TYPE_CHECKING:  # the CLI imports heavy modules lazily, inside the commands
+    from gantry_sb3.learning.config import RunConfig
+    from gantry_sb3.learning.rundir import RunDirectory
+    from gantry_sb3.sim import LineConfig
 
 app = typer.Typer(
     no_args_is_help=True,
@@ -33,7 +38,7 @@ ConfigOpt = Annotated[Path | None, typer.Option("--config", "-c", help="YAML con
 JsonOpt = Annotated[bool, typer.Option("--json", help="print one JSON object")]
 
 
-def _line_config(preset: str | None, config: Path | None) -> Any:
+def _line_config(preset: str | None, config: Path | None) -> LineConfig:
     from gantry_sb3.config import load_line_config
 
     try:
@@ -139,7 +144,7 @@ AGENT_PRESETS = {1: "sarl-1-loader", 2: "exp2-restricted", 3: "three-loaders-4x2
 DEFAULT_EPISODES = 1200  # `train --agents N`: minutes on a laptop; ε reaches its floor by ~1000
 
 
-def scale_budget(cfg: Any, budget: float, episodes: int) -> Any:
+def scale_budget(cfg: RunConfig, budget: float, episodes: int) -> RunConfig:
     """Scale the episode count, and the ε decay with it (ε reaches its floor at the same point)."""
     n = max(1, round(episodes * budget))
     agent = cfg.agent
@@ -240,27 +245,22 @@ def train(
                 overrides["env"]["episode_minutes"] = episode_minutes
             if algo is not None:
                 overrides["agent"]["algo"] = algo.value
+            if episodes is not None:
+                overrides["training"]["episodes"] = episodes
+            default_line = agents is not None and preset == AGENT_PRESETS.get(agents)
+            if default_line and episodes is None and budget is None:
+                overrides["training"]["episodes"] = DEFAULT_EPISODES
             cfg = load_run_config(preset, config, overrides)
             if agents is not None and len(cfg.line.loaders) != agents:
                 fail(f"--agents {agents} but the line has {len(cfg.line.loaders)} loaders")
-            n_episodes = episodes if episodes is not None else cfg.training.episodes
-            if (
-                agents is not None
-                and preset == AGENT_PRESETS.get(agents)
-                and episodes is None
-                and budget is None
-            ):
-                n_episodes = DEFAULT_EPISODES
+            if default_line and episodes is None and budget is None:
+                study = load_run_config(preset).training.episodes
                 typer.echo(
-                    f"default budget: {n_episodes} episodes (the study: {cfg.training.episodes}; "
-                    f"--episodes {cfg.training.episodes} for the full run)"
+                    f"default budget: {DEFAULT_EPISODES} episodes (the study: {study}; "
+                    f"--episodes {study} for the full run)"
                 )
             if budget is not None:
-                cfg = scale_budget(cfg, budget, n_episodes)
-                n_episodes = cfg.training.episodes
-            cfg = cfg.model_copy(
-                update={"training": cfg.training.model_copy(update={"episodes": n_episodes})}
-            )
+                cfg = scale_budget(cfg, budget, cfg.training.episodes)
             if run_dir is None:
                 name = preset or (config.stem if config else "run")
                 kind = "sarl" if cfg.training.sarl else cfg.training.mode
@@ -272,16 +272,17 @@ def train(
     _train(cfg, run, resume=resume is not None, progress=progress)
 
 
-def _train(cfg: object, run: object, resume: bool, progress: bool) -> None:
+def _train(cfg: RunConfig, run: RunDirectory, resume: bool, progress: bool) -> None:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from gantry_sb3.learning.trainer import Trainer, TrainingError, TrainingInterrupted
 
-    t = cfg.training  # type: ignore[attr-defined]
-    what = "single agent (global view)" if t.sarl else f"{len(cfg.line.loaders)} agents, {t.mode}"  # type: ignore[attr-defined]
+    t = cfg.training
+    what = "single agent (global view)" if t.sarl else f"{len(cfg.line.loaders)} agents, {t.mode}"
     typer.echo(
-        f"training {what}, {cfg.agent.algo}, {t.episodes} episodes of {cfg.env.episode_minutes:g} min -> {run.root}"
-    )  # type: ignore[attr-defined]
+        f"training {what}, {cfg.agent.algo}, {t.episodes} episodes of "
+        f"{cfg.env.episode_minutes:g} min -> {run.root}"
+    )
     bar = Progress(
         TextColumn("episode"),
         MofNCompleteColumn(),
@@ -297,7 +298,7 @@ def _train(cfg: object, run: object, resume: bool, progress: bool) -> None:
             task, completed=e, info=f"{row['throughput_per_hour']:.0f}/h  ε {row['epsilon']:.3f}"
         )
 
-    trainer = Trainer(cfg, run, resume=resume, on_episode=on_episode)  # type: ignore[arg-type]
+    trainer = Trainer(cfg, run, resume=resume, on_episode=on_episode)
     try:
         with bar:
             bar.update(task, completed=trainer.start_episode)
@@ -315,7 +316,7 @@ def _train(cfg: object, run: object, resume: bool, progress: bool) -> None:
     )
     typer.echo(
         f"done: {rec.episode} episodes in {rec.wall_seconds:.0f} s; {best}; models in {run.root}"
-    )  # type: ignore[attr-defined]
+    )
 
 
 class Which(str, Enum):
@@ -367,13 +368,12 @@ def evaluate(
             if not paths or not any(p.is_file() for p in paths):
                 fail(f"{run_dir} has no {model.value} models (agent_<i>/{model.value}.zip)")
             sarl = cfg.training.sarl
+            if preset is not None or config is not None:  # the run's agents on another line
+                cfg = cfg.model_copy(update={"line": load_run_config(preset, config).line})
         else:
             paths = list(agent or [])
             sarl = False
             cfg = load_run_config(preset, config)
-        if preset is not None or config is not None:
-            other = load_run_config(preset, config)
-            cfg = cfg.model_copy(update={"line": other.line})  # same agents, another line
         models = [load_agent(p) for p in paths]
         if run_dir is None and len(models) == 1 and len(cfg.line.loaders) > 1:
             sarl = True  # one zip for several loaders: a single-agent (global view) model

@@ -132,7 +132,9 @@ class EpisodeRecorder:
             tb.add_scalar("line/finished", st.finished, e)
             tb.add_scalar("line/epsilon", row["epsilon"], e)
             for i in range(self.n_loaders):
-                tb.add_scalar(f"line/actions_per_hour/loader_{i}", sum(st.actions[i].values()) / hours, e)
+                tb.add_scalar(
+                    f"line/actions_per_hour/loader_{i}", sum(st.actions[i].values()) / hours, e
+                )
                 tb.add_scalar(f"line/blocked_seconds/loader_{i}", st.blocked_time[i], e)
             tb.flush()
         self.episode = e
@@ -182,7 +184,10 @@ class EpisodeRecorder:
         state = self.state()
         state["save_replay"] = self.save_replay
         state.update(extra or {})
-        state = {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in state.items()}
+        state = {
+            k: (None if isinstance(v, float) and not np.isfinite(v) else v)
+            for k, v in state.items()
+        }
         self.run.write_state(state)
 
     def save_final(self) -> None:
@@ -212,8 +217,10 @@ class AgentEpisodeCallback(BaseCallback):
         action_names: Sequence[str],
         first_episode: int = 0,
         should_stop: Callable[[], bool] | None = None,
+        fault: Callable[[int, int], None] | None = None,
     ) -> None:
         super().__init__()
+        self.fault = fault  # test hook: called as fault(agent, num_timesteps) on every step
         self.agent = agent
         self.recorder = recorder
         self.action_names = list(action_names)
@@ -225,6 +232,8 @@ class AgentEpisodeCallback(BaseCallback):
         self._n_updates = -1
 
     def _on_step(self) -> bool:
+        if self.fault is not None:
+            self.fault(self.agent, self.num_timesteps)
         loc = self.locals
         actions = loc.get("actions")
         if actions is not None:

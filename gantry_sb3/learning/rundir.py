@@ -157,4 +157,7 @@ class MetricsWriter:
 
 def read_metrics(path: Path) -> list[dict[str, float]]:
     with path.open() as f:
-        return [{k: float(v) if v not in ("", None) else float("nan") for k, v in r.items()} for r in csv.DictReader(f)]
+        return [
+            {k: float(v) if v not in ("", None) else float("nan") for k, v in r.items()}
+            for r in csv.DictReader(f)
+        ]

@@ -14,6 +14,7 @@ Both write the same run directory (see :mod:`gantry_sb3.learning.rundir`).
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import traceback
 from collections.abc import Callable
@@ -67,8 +68,8 @@ class Trainer:
         self._stop = threading.Event()
         self.state: dict[str, Any] = run.read_state() if resume else {}
         self.start_episode = int(self.state.get("episode", 0))
-        if not resume:
-            atomic_write_text(run.config_path, cfg.to_yaml())
+        # Also on resume: the budget may have been raised (--episodes), and config.yaml says so.
+        atomic_write_text(run.config_path, cfg.to_yaml())
 
     # ---- building ---------------------------------------------------------------------------
     def _model(self, i: int, env: DummyVecEnv, **kw: Any) -> BaseAlgorithm:
@@ -125,16 +126,17 @@ class Trainer:
             on_episode=self.on_episode,
         )
 
-    def _callback(self, i: int, recorder: EpisodeRecorder, names: list[str]) -> AgentEpisodeCallback:
-        fault = self.fault
-
-        class _Cb(AgentEpisodeCallback):
-            def _on_step(self) -> bool:
-                if fault is not None:
-                    fault(self.agent, self.num_timesteps)
-                return super()._on_step()
-
-        return _Cb(i, recorder, names, first_episode=self.start_episode, should_stop=self._stop.is_set)
+    def _callback(
+        self, i: int, recorder: EpisodeRecorder, names: list[str]
+    ) -> AgentEpisodeCallback:
+        return AgentEpisodeCallback(
+            i,
+            recorder,
+            names,
+            first_episode=self.start_episode,
+            should_stop=self._stop.is_set,
+            fault=self.fault,
+        )
 
     # ---- running ----------------------------------------------------------------------------
     def request_stop(self) -> None:
@@ -150,20 +152,21 @@ class Trainer:
             return self._run_threaded()
         return self._run_alternating()
 
-    def _learn(self, model: BaseAlgorithm, cb: AgentEpisodeCallback) -> None:
+    def _learn(self, model: BaseAlgorithm, cb: AgentEpisodeCallback, fresh: bool) -> None:
         model.learn(
             total_timesteps=_UNBOUNDED_STEPS,
             callback=cb,
             log_interval=1,
             tb_log_name=f"agent_{cb.agent}",
-            reset_num_timesteps=not self.resume,
+            reset_num_timesteps=fresh,
         )
 
     def _finish(
-        self, recorder: EpisodeRecorder, interrupted: bool, extra: dict[str, Any] | None = None
+        self, recorder: EpisodeRecorder, extra: dict[str, Any] | None = None
     ) -> EpisodeRecorder:
-        """Checkpoint; then either raise TrainingInterrupted or save the final models."""
-        if interrupted or not recorder.done:
+        """Checkpoint; then save the final models, or raise TrainingInterrupted if the budget
+        is not spent (Ctrl-C, or a stop request)."""
+        if not recorder.done:
             recorder.checkpoint({"interrupted": True, **(extra or {})})
             recorder.close()
             raise TrainingInterrupted(
@@ -183,11 +186,9 @@ class Trainer:
         model = self._model(0, env, duration_discount=False)
         recorder = self._recorder([model], view.n_loaders)
         cb = self._callback(0, recorder, view.action_names)
-        try:
-            self._learn(model, cb)
-        except KeyboardInterrupt:
-            return self._finish(recorder, interrupted=True)
-        return self._finish(recorder, interrupted=self._stop.is_set() and not recorder.done)
+        with contextlib.suppress(KeyboardInterrupt):  # Ctrl-C: _finish checkpoints
+            self._learn(model, cb, fresh=not self.resume)
+        return self._finish(recorder)
 
     def _run_threaded(self) -> EpisodeRecorder:
         cfg = self.cfg
@@ -211,7 +212,7 @@ class Trainer:
         def work(i: int) -> None:
             cb = self._callback(i, recorder, views[i].action_names)
             try:
-                self._learn(models[i], cb)
+                self._learn(models[i], cb, fresh=not self.resume)
             except BaseException as exc:
                 if not shared.closed:
                     errors.append((i, exc, traceback.format_exc()))
@@ -220,16 +221,17 @@ class Trainer:
                 if self._stop.is_set() or recorder.done:
                     shared.close()
 
-        threads = [threading.Thread(target=work, args=(i,), name=f"agent_{i}", daemon=True) for i in range(n)]
+        threads = [
+            threading.Thread(target=work, args=(i,), name=f"agent_{i}", daemon=True)
+            for i in range(n)
+        ]
         for th in threads:
             th.start()
-        interrupted = False
         try:
             while any(th.is_alive() for th in threads):
                 for th in threads:
                     th.join(timeout=0.1)
         except KeyboardInterrupt:
-            interrupted = True
             self.request_stop()
             shared.close()
             for th in threads:
@@ -238,7 +240,7 @@ class Trainer:
             i, exc, tb = errors[0]
             recorder.close()
             raise TrainingError(f"agent {i} failed: {exc!r}\n{tb}") from exc
-        return self._finish(recorder, interrupted or self._stop.is_set())
+        return self._finish(recorder)
 
     def _run_alternating(self) -> EpisodeRecorder:
         cfg = self.cfg
@@ -253,7 +255,9 @@ class Trainer:
         for i, line in enumerate(lines):
             for j in range(n):
                 if j != i:
-                    player = ModelCoPlayer(models[j], j, cfg.env, deterministic=not t.co_player_epsilon)
+                    player = ModelCoPlayer(
+                        models[j], j, cfg.env, deterministic=not t.co_player_epsilon
+                    )
                     line.set_co_player(j, player)
         recorder = self._recorder(models, n)
         callbacks = [self._callback(i, recorder, views[i].action_names) for i in range(n)]
@@ -265,22 +269,11 @@ class Trainer:
                 end = min(recorder.episode + t.alternate_episodes, t.episodes)
                 cb = callbacks[i]
                 cb.episode = recorder.episode
-                stop_at = end
-
-                def stop(stop_at: int = stop_at) -> bool:
-                    return self._stop.is_set() or recorder.episode >= stop_at
-
-                cb.should_stop = stop
-                model = models[i]
-                model.learn(
-                    total_timesteps=_UNBOUNDED_STEPS,
-                    callback=cb,
-                    log_interval=1,
-                    tb_log_name=f"agent_{i}",
-                    reset_num_timesteps=False,
-                )
+                cb.should_stop = lambda end=end: self._stop.is_set() or recorder.episode >= end
+                # Never reset the step count: each turn continues the agent's own learning.
+                self._learn(models[i], cb, fresh=False)
                 if recorder.episode >= end:
                     turn += 1
         except KeyboardInterrupt:
             self.request_stop()
-        return self._finish(recorder, self._stop.is_set() and not recorder.done, {"turn": turn})
+        return self._finish(recorder, {"turn": turn})
