@@ -5,8 +5,13 @@ validates its "best" and "final" models with ``gantry-sb3 evaluate`` (greedy, ma
 episodes) next to FIFO, the heuristic and the upper bound on the same seeds. Every number in
 the table comes from these runs; only the study's own figures (its column) are quoted.
 
-    python benchmarks/suite.py --budget 0.3 --val-episodes 50 --jobs 2     # about an hour
-    python benchmarks/suite.py --quick                                     # a few minutes
+    python benchmarks/suite.py                      # study budgets (single agent capped), hours
+    python benchmarks/suite.py --budget 0.3         # about an hour on 2 cores
+    python benchmarks/suite.py --quick              # a few minutes
+
+Each finished entry is kept in ``<out>/<entry>-s<seed>.result.json`` and the table is rewritten
+after every entry, so a stopped suite loses only the entries in progress: run the same command
+again and it reuses every entry trained with the same settings (``--fresh`` retrains all).
 """
 
 from __future__ import annotations
@@ -22,7 +27,7 @@ import shlex
 import subprocess
 import sys
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -75,10 +80,10 @@ ENTRIES = [
         {"env": {"observation": "global"}},
     ),
     Entry(
-        "ablation: all stations + rule 13",
+        "ablation: all stations, study's rules (no 13)",
         "exp1-all-stations",
         "ablation",
-        {"env": {"restrictions": {"enabled": [*range(1, 12), 13]}}},
+        {"env": {"restrictions": {"enabled": list(range(1, 12))}}},
     ),
 ]
 QUICK = ["exp2-restricted", "sarl-1-loader"]
@@ -110,10 +115,8 @@ def episodes_to_95(metrics: Path, window: int = 10) -> tuple[float, float]:
     return float(rows[i]["episode"]), float(rows[i]["wall_seconds"])
 
 
-def run_entry(e: Entry, args: argparse.Namespace, seed: int) -> dict[str, Any]:
-    root = Path(args.out) / f"{slug(e)}-s{seed}"
-    cfg_dir = Path(args.out) / "configs"
-    cfg_dir.mkdir(parents=True, exist_ok=True)
+def entry_config(e: Entry, args: argparse.Namespace) -> tuple[dict[str, Any], float]:
+    """The entry's run config (preset plus overrides) and its budget after the cap."""
     data, _origin = load_raw(e.preset)
     for section, values in e.overrides.items():
         data[section] = {**(data.get(section) or {}), **values}
@@ -121,6 +124,53 @@ def run_entry(e: Entry, args: argparse.Namespace, seed: int) -> dict[str, Any]:
     budget = args.budget
     if args.max_episodes and episodes * budget > args.max_episodes:
         budget = args.max_episodes / episodes  # e.g. the single agent's 40,000 episodes
+    return data, budget
+
+
+def estimated_cost(e: Entry, args: argparse.Namespace) -> float:
+    """Rough training cost (simulated loader-minutes), to start the longest entries first."""
+    data, budget = entry_config(e, args)
+    episodes = int((data.get("training") or {}).get("episodes", 1200)) * budget
+    minutes = float((data.get("env") or {}).get("episode_minutes", 20))
+    ppo = (data.get("agent") or {}).get("algo") == "maskable-ppo"
+    return episodes * minutes * (4.0 if ppo else 1.0)  # MaskablePPO ran ~4x slower per episode
+
+
+def settings(e: Entry, args: argparse.Namespace, seed: int) -> dict[str, Any]:
+    """What a cached result must match to be reused."""
+    data, budget = entry_config(e, args)
+    return {
+        "config": data,
+        "seed": seed,
+        "budget": round(budget, 6),
+        "val_episodes": args.val_episodes,
+        "val_hours": args.val_hours,
+    }
+
+
+def result_path(e: Entry, args: argparse.Namespace, seed: int) -> Path:
+    return Path(args.out) / f"{slug(e)}-s{seed}.result.json"
+
+
+def cached_result(e: Entry, args: argparse.Namespace, seed: int) -> dict[str, Any] | None:
+    path = result_path(e, args, seed)
+    if args.fresh or not path.is_file():
+        return None
+    stored = json.loads(path.read_text())
+    if stored.get("settings") != json.loads(json.dumps(settings(e, args, seed))):
+        return None
+    stored["entry"], stored["reused"] = e, True
+    return stored
+
+
+def run_entry(e: Entry, args: argparse.Namespace, seed: int) -> dict[str, Any]:
+    cached = cached_result(e, args, seed)
+    if cached is not None:
+        return cached
+    root = Path(args.out) / f"{slug(e)}-s{seed}"
+    cfg_dir = Path(args.out) / "configs"
+    cfg_dir.mkdir(parents=True, exist_ok=True)
+    data, budget = entry_config(e, args)
     data["training"] = {**(data.get("training") or {}), "seed": seed}
     cfg_file = cfg_dir / f"{slug(e)}-s{seed}.yaml"
     cfg_file.write_text(yaml.safe_dump(data, sort_keys=False))
@@ -142,6 +192,7 @@ def run_entry(e: Entry, args: argparse.Namespace, seed: int) -> dict[str, Any]:
     if train.returncode != 0:
         result["error"] = f"train failed (exit {train.returncode}), see {log}"
         return result
+    t1 = time.perf_counter()
     for which in ("best", "final"):
         ev = subprocess.run(
             cli("evaluate", str(root), "--model", which, "--episodes", str(args.val_episodes), "--hours", str(args.val_hours), "--json"),
@@ -155,36 +206,86 @@ def run_entry(e: Entry, args: argparse.Namespace, seed: int) -> dict[str, Any]:
     result["episodes"] = state["episode"]
     result["best_episode"] = state.get("best_episode")
     result["to95"] = episodes_to_95(root / "metrics.csv")
+    result["eval_wall"] = time.perf_counter() - t1
+    keep = {k: v for k, v in result.items() if k != "entry"}
+    keep["settings"] = settings(e, args, seed)
+    result_path(e, args, seed).write_text(json.dumps(keep, indent=1))
     return result
 
 
-def fmt_tp(d: dict[str, Any]) -> str:
-    return f"{d['mean']:.1f} ± {d['ci95']:.1f}"
+def fmt_tp(ds: list[dict[str, Any]]) -> str:
+    """One seed: mean ± 95% CI over the validation episodes; several: mean of the seeds' means."""
+    if len(ds) == 1:
+        return f"{ds[0]['mean']:.1f} ± {ds[0]['ci95']:.1f}"
+    means = [d["mean"] for d in ds]
+    return f"{sum(means) / len(means):.1f} (seeds: {', '.join(f'{m:.1f}' for m in means)})"
 
 
-def table(results: list[dict[str, Any]]) -> str:
+def row(e: Entry, runs: list[dict[str, Any]], seeds: int) -> str:
+    done = [r for r in runs if "error" not in r]
+    failed = [r for r in runs if "error" in r]
+    if not done:
+        why = f"failed: {failed[0]['error']}" if failed else "not run yet"
+        return f"| {e.label} | {e.preset} | – | {why} | | | | | | | {e.study} |"
+    first = done[0]
+    best = [r["best"] for r in done]
+    final = [r["final"] for r in done]
+    acts = " + ".join(f"{a:.0f}" for a in first["best"]["actions_per_hour"])
+    to95 = "; ".join(f"{r['to95'][0]:.0f}, {r['to95'][1]:.0f} s" for r in done)
+    seeds_note = f" ({len(done)} of {seeds} seeds)" if len(done) < seeds else ""
+    b = first["best"]
+    return (
+        f"| {e.label} | {e.preset} | {first['episodes']} ({first['budget']:.3g}){seeds_note} "
+        f"| {fmt_tp([d['throughput_per_hour'] for d in best])} | {acts} "
+        f"| {fmt_tp([d['throughput_per_hour'] for d in final])} | {to95} "
+        f"| {fmt_tp([b['fifo_throughput_per_hour']])} | {fmt_tp([b['heuristic_throughput_per_hour']])} "
+        f"| {b['upper_bound_per_hour']:.1f} | {e.study} |"
+    )
+
+
+def table(entries: list[Entry], results: dict[tuple[int, int], dict[str, Any]], seeds: int) -> str:
     head = (
-        "| strategy | preset | episodes (budget) | validated best /h | actions/h per agent (best) "
+        "| strategy | preset | episodes (budget) | validated best /h | actions/h per agent (best, seed 0) "
         "| validated final /h | to 95% of best MA: episode, wall | FIFO /h | heuristic /h | bound /h | study |\n"
         "|---|---|---|---|---|---|---|---|---|---|---|\n"
     )
-    lines = []
-    for r in results:
-        e: Entry = r["entry"]
-        if "error" in r:
-            lines.append(
-                f"| {e.label} | {e.preset} | – | failed: {r['error']} | | | | | | | {e.study} |"
-            )
-            continue
-        b, f = r["best"], r["final"]
-        acts = " + ".join(f"{a:.0f}" for a in b["actions_per_hour"])
-        ep95, w95 = r["to95"]
-        lines.append(
-            f"| {e.label} | {e.preset} | {r['episodes']} ({r['budget']:.3g}) | {fmt_tp(b['throughput_per_hour'])} | {acts} "
-            f"| {fmt_tp(f['throughput_per_hour'])} | {ep95:.0f}, {w95:.0f} s | {fmt_tp(b['fifo_throughput_per_hour'])} "
-            f"| {fmt_tp(b['heuristic_throughput_per_hour'])} | {b['upper_bound_per_hour']:.1f} | {e.study} |"
-        )
+    lines = [
+        row(e, [results[k, s] for s in range(seeds) if (k, s) in results], seeds)
+        for k, e in enumerate(entries)
+    ]
     return head + "\n".join(lines) + "\n"
+
+
+def report(
+    args: argparse.Namespace,
+    entries: list[Entry],
+    results: dict[tuple[int, int], dict[str, Any]],
+    wall: float,
+    total: int,
+) -> str:
+    cmd = "python benchmarks/suite.py " + shlex.join(sys.argv[1:])
+    fresh = [r for r in results.values() if not r.get("reused")]
+    reused = len(results) - len(fresh)
+    compute = sum(r.get("train_wall", 0.0) + r.get("eval_wall", 0.0) for r in results.values())
+    status = (
+        "complete"
+        if len(results) == total
+        else f"in progress or stopped: {len(results)} of {total} runs done"
+    )
+    return (
+        "# Results\n\n"
+        f"Produced by `{cmd}` on {time.strftime('%Y-%m-%d')} ({status}): {platform.machine()} "
+        f"({os.cpu_count()} cores), Python {platform.python_version()}. This invocation: "
+        f"{wall / 60:.1f} min wall with {args.jobs} jobs in parallel, {len(fresh)} runs trained"
+        + (f", {reused} reused from an earlier invocation with the same settings" if reused else "")
+        + f"; {compute / 60:.1f} min of training and validation summed over all runs in the table. "
+        f"Budget {args.budget:g} of each preset's episodes (capped at {args.max_episodes}), "
+        "ε decay scaled to match; validation: "
+        f"{args.val_episodes} greedy episodes of {args.val_hours:g} h (seeds 10000...), the same "
+        "seeds for FIFO and the heuristic. The 'study' column quotes the study's reported figures "
+        "(its simulator, its timings); everything else was measured by these runs.\n\n"
+        + table(entries, results, args.seeds)
+    )
 
 
 def main() -> None:
@@ -199,9 +300,12 @@ def main() -> None:
     p.add_argument("--jobs", type=int, default=2)
     p.add_argument("--only", nargs="*", help="entry presets/labels to run")
     p.add_argument("--quick", action="store_true", help="tiny budgets: see the pipeline work")
+    p.add_argument("--fresh", action="store_true", help="retrain entries that have a result")
     p.add_argument("--out", default="runs/suite")
     p.add_argument("--docs", default="docs/results.md")
     args = p.parse_args()
+    if args.budget <= 0 or args.val_episodes < 1 or args.seeds < 1 or args.jobs < 1:
+        p.error("--budget must be > 0; --val-episodes, --seeds and --jobs at least 1")
     entries = ENTRIES
     if args.quick:
         args.budget, args.max_episodes, args.val_episodes, args.val_hours = 0.004, 10, 2, 0.5
@@ -209,32 +313,26 @@ def main() -> None:
         if args.docs == "docs/results.md":
             args.docs = str(Path(args.out) / "results.md")
     if args.only:
+        unknown = set(args.only) - {e.preset for e in entries} - {e.label for e in entries}
+        if unknown:
+            p.error(f"no entry named {sorted(unknown)}")
         entries = [e for e in entries if e.preset in args.only or e.label in args.only]
-    jobs = [(e, s) for e in entries for s in range(args.seeds)]
+    jobs = [(k, s) for k, e in enumerate(entries) for s in range(args.seeds)]
+    jobs.sort(key=lambda j: -estimated_cost(entries[j[0]], args))  # longest first: less idle
+    docs = Path(args.docs)
+    docs.parent.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
+    results: dict[tuple[int, int], dict[str, Any]] = {}
     with ThreadPoolExecutor(max_workers=args.jobs) as pool:
-        futures = [pool.submit(run_entry, e, args, s) for e, s in jobs]
-        results = []
-        for fut in futures:
-            r = fut.result()
-            results.append(r)
-            status = r.get("error") or f"best {fmt_tp(r['best']['throughput_per_hour'])}/h"
-            print(f"{r['entry'].label} (seed {r['seed']}): {status}", flush=True)
-    wall = time.perf_counter() - started
-    cmd = "python benchmarks/suite.py " + shlex.join(sys.argv[1:])
-    text = (
-        "# Results\n\n"
-        f"Produced by `{cmd}` on {time.strftime('%Y-%m-%d')}: {platform.machine()} "
-        f"({os.cpu_count()} cores), Python {platform.python_version()}, {wall / 60:.0f} min wall for the "
-        f"whole suite with {args.jobs} jobs in parallel. Budget {args.budget:g} of each preset's "
-        f"episodes (capped at {args.max_episodes}), ε decay scaled to match; validation: "
-        f"{args.val_episodes} greedy episodes of {args.val_hours:g} h (seeds 10000...), the same seeds for "
-        "FIFO and the heuristic. The 'study' column quotes the study's reported figures "
-        "(its simulator, its timings); everything else was measured by this run.\n\n"
-        + table(results)
-    )
-    Path(args.docs).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.docs).write_text(text)
+        futures = {pool.submit(run_entry, entries[k], args, s): (k, s) for k, s in jobs}
+        for fut in as_completed(futures):
+            k, s = futures[fut]
+            r = results[k, s] = fut.result()
+            status = r.get("error") or f"best {fmt_tp([r['best']['throughput_per_hour']])}/h"
+            print(f"{entries[k].label} (seed {s}): {status}", flush=True)
+            # The table after every run: a stopped suite keeps what it finished.
+            text = report(args, entries, results, time.perf_counter() - started, len(jobs))
+            docs.write_text(text)
     print(text)
 
 

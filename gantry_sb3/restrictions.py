@@ -2,7 +2,8 @@
 
 Each rule is evaluated on the loader's *local view* (its own position and gripper, its work
 area's stations, its neighbours' positions) and can be switched on or off
-(``RestrictionConfig.enabled``; rules 1-11 by default, 12 off):
+(``RestrictionConfig.enabled``; rules 1-11 and 13 by default, 12 off; the study's list is
+1-12):
 
    1 load when the gripper is full
    2 load from an empty station (an empty machine, or Conveyor_In with nothing queued)
@@ -20,9 +21,10 @@ area's stations, its neighbours' positions) and can be switched on or off
      from D, E, F): the neighbour would block the drive
   12 load a workpiece whose next step lies outside the work area (the loader could never
      unload it)
-  13 (ours, off by default) drive towards a neighbour that is blocked by this loader: a
-     head-on drive the line's deadlock rule would cut short; a greedy policy that keeps
-     choosing it can hold both loaders forever
+  13 (ours, not in the study) drive towards a neighbour that is blocked by this loader: a
+     head-on drive the line's deadlock rule always cuts short, so it can never succeed. A
+     greedy policy that keeps choosing it holds both loaders forever (seen on the
+     all-stations line, docs/results.md); switch it off for the study's exact rule set
 
 No rule concerns waiting, so wait stays allowed and the mask is never empty.
 
@@ -64,7 +66,7 @@ class Restriction(IntEnum):
     DRIVE_INTO_BLOCKED_NEIGHBOUR = 13
 
 
-DEFAULT_RESTRICTIONS: tuple[int, ...] = tuple(range(1, 12))
+DEFAULT_RESTRICTIONS: tuple[int, ...] = (*range(1, 12), 13)
 
 
 class RestrictionConfig(BaseModel):

@@ -367,7 +367,7 @@ def test_wait_is_kept_when_nothing_else_is_allowed() -> None:
 def test_env_config() -> None:
     cfg = EnvConfig()
     assert (cfg.episode_minutes, cfg.observation, cfg.penalty) == (20.0, "local", 100.0)
-    assert cfg.restrictions.enabled == tuple(range(1, 12)) and cfg.rewards.deliver == 5.0
+    assert cfg.restrictions.enabled == (*range(1, 12), 13) and cfg.rewards.deliver == 5.0
     with pytest.raises(ValueError):
         EnvConfig(episode_minute=5)  # type: ignore[call-arg]
     with pytest.raises(ValueError):
@@ -381,7 +381,7 @@ def test_env_config() -> None:
 
 
 def test_restriction_config_validation() -> None:
-    assert RestrictionConfig().enabled == tuple(range(1, 12))
+    assert RestrictionConfig().enabled == (*range(1, 12), 13)
     assert RestrictionConfig(enabled=[12, 3, 3]).enabled == (3, 12)
     with pytest.raises(ValueError, match="unknown restriction"):
         RestrictionConfig(enabled=(14,))
@@ -742,7 +742,9 @@ def test_threaded_views_are_deterministic() -> None:
     assert a == b
     for log in a:
         assert sum(1 for row in log if row[-1]) == 3  # three episodes, each ends truncated
-        assert all(row[4] > 0 for row in log)
+        # Every action takes time; only a request landing exactly on the horizon gets a
+        # zero-length, truncated last step.
+        assert all(row[4] > 0 or (row[6] and row[5] == THREAD_ENV.episode_seconds) for row in log)
     # Every transition of agent i starts where its previous one ended (its own requests).
     for log in a:
         for prev, row in itertools.pairwise(log):

@@ -8,7 +8,7 @@ line:
     - {area: [Station_C, Conveyor_Out]}
 env:
   episode_minutes: 20
-  restrictions: {enabled: [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12]}
+  restrictions: {enabled: [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13]}
   rewards: {function: graduated, drive_penalty: consecutive}
 agent:
   epsilon_decay: 0.99311
