@@ -1,0 +1,128 @@
+"""The benchmark suite's bookkeeping: cached results, the table, the moving-average figure.
+
+The suite itself trains for hours; these tests exercise its logic on hand-made results.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _load_suite() -> Any:
+    spec = importlib.util.spec_from_file_location("suite", ROOT / "benchmarks" / "suite.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["suite"] = module  # dataclasses look their module up by name
+    spec.loader.exec_module(module)
+    return module
+
+
+suite = _load_suite()
+
+
+def _args(tmp_path: Path, **kw: Any) -> argparse.Namespace:
+    base = {
+        "budget": 1.0,
+        "max_episodes": 2500,
+        "val_episodes": 100,
+        "val_hours": 2.0,
+        "seeds": 1,
+        "jobs": 1,
+        "fresh": False,
+        "out": str(tmp_path),
+    }
+    return argparse.Namespace(**{**base, **kw})
+
+
+def _evaluation(mean: float) -> dict[str, Any]:
+    tp = {"mean": mean, "ci95": 0.5}
+    return {
+        "throughput_per_hour": tp,
+        "actions_per_hour": [1400.0, 1300.0],
+        "fifo_throughput_per_hour": {"mean": 155.0, "ci95": 0.0},
+        "heuristic_throughput_per_hour": {"mean": 158.5, "ci95": 0.0},
+        "upper_bound_per_hour": 234.1,
+    }
+
+
+def _result(mean: float) -> dict[str, Any]:
+    return {
+        "best": _evaluation(mean),
+        "final": _evaluation(mean - 2),
+        "episodes": 2500,
+        "budget": 1.0,
+        "to95": (300.0, 120.0),
+        "train_wall": 60.0,
+        "eval_wall": 30.0,
+    }
+
+
+def _store(e: Any, args: argparse.Namespace, seed: int, result: dict[str, Any]) -> None:
+    data = {**result, "settings": suite.settings(e, args, seed)}
+    suite.result_path(e, args, seed).write_text(json.dumps(data))
+
+
+def test_cached_result_is_reused_only_with_the_same_settings(tmp_path: Path) -> None:
+    e = suite.ENTRIES[3]  # exp2-restricted
+    args = _args(tmp_path)
+    assert suite.cached_result(e, args, 0) is None
+    _store(e, args, 0, _result(166.0))
+    hit = suite.cached_result(e, args, 0)
+    assert hit is not None and hit["reused"] and hit["best"]["throughput_per_hour"]["mean"] == 166
+    assert suite.cached_result(e, args, 1) is None  # another seed
+    assert suite.cached_result(e, _args(tmp_path, val_episodes=50), 0) is None
+    assert suite.cached_result(e, _args(tmp_path, budget=0.3), 0) is None
+    assert suite.cached_result(e, _args(tmp_path, fresh=True), 0) is None
+    # Entries on one preset with different overrides never share a result.
+    ppo = next(x for x in suite.ENTRIES if x.label == "peer: MaskablePPO")
+    assert suite.result_path(ppo, args, 0) != suite.result_path(e, args, 0)
+    assert suite.cached_result(ppo, args, 0) is None
+
+
+def test_budget_cap_and_longest_first(tmp_path: Path) -> None:
+    args = _args(tmp_path)
+    sarl = next(x for x in suite.ENTRIES if x.preset == "sarl-2-loaders")
+    data, budget = suite.entry_config(sarl, args)
+    assert data["training"]["episodes"] * budget == pytest.approx(2500)
+    exp2 = next(x for x in suite.ENTRIES if x.preset == "exp2-restricted")
+    ppo = next(x for x in suite.ENTRIES if x.label == "peer: MaskablePPO")
+    assert suite.estimated_cost(ppo, args) > suite.estimated_cost(exp2, args)
+
+
+def test_table_rows_for_done_missing_failed_and_several_seeds(tmp_path: Path) -> None:
+    entries = suite.ENTRIES[2:5]
+    results = {
+        (0, 0): _result(160.0),
+        (0, 1): _result(164.0),
+        (1, 0): {"error": "train failed (exit 1), see x.log"},
+    }
+    text = suite.table(entries, results, seeds=2)
+    rows = text.splitlines()[2:]
+    assert len(rows) == 3
+    assert "162.0 (seeds: 160.0, 164.0)" in rows[0] and "160.0 (seeds: 158.0, 162.0)" in rows[0]
+    assert "failed: train failed" in rows[1]
+    assert "not run yet" in rows[2]
+    one = suite.table(entries[:1], {(0, 0): _result(160.0)}, seeds=1)
+    assert "160.0 ± 0.5" in one and "155.0 ± 0.0" in one and "234.1" in one
+
+
+def test_episodes_to_95(tmp_path: Path) -> None:
+    metrics = tmp_path / "metrics.csv"
+    tp = [0, 0, 100, 100, 100, 100, 100, 100, 100, 100, 100, 100]
+    rows = ["episode,throughput_per_hour,wall_seconds"]
+    rows += [f"{i + 1},{v},{2.0 * (i + 1)}" for i, v in enumerate(tp)]
+    metrics.write_text("\n".join(rows) + "\n")
+    # Moving average over 10: reaches 95 only once both zeros left the window (episode 12).
+    assert suite.episodes_to_95(metrics) == (12.0, 24.0)
+    metrics.write_text("episode,throughput_per_hour,wall_seconds\n1,0,1.0\n")
+    assert all(math.isnan(v) for v in suite.episodes_to_95(metrics))
