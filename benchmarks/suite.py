@@ -293,7 +293,7 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     p.add_argument("--budget", type=float, default=1.0, help="fraction of each preset's episodes")
-    p.add_argument("--max-episodes", type=int, default=2500, help="cap per entry (0: none)")
+    p.add_argument("--max-episodes", type=int, default=5000, help="cap per entry (0: none)")
     p.add_argument("--val-episodes", type=int, default=100)
     p.add_argument("--val-hours", type=float, default=2.0)
     p.add_argument("--seeds", type=int, default=1)

@@ -33,7 +33,7 @@ suite = _load_suite()
 def _args(tmp_path: Path, **kw: Any) -> argparse.Namespace:
     base = {
         "budget": 1.0,
-        "max_episodes": 2500,
+        "max_episodes": 5000,
         "val_episodes": 100,
         "val_hours": 2.0,
         "seeds": 1,
@@ -93,7 +93,7 @@ def test_budget_cap_and_longest_first(tmp_path: Path) -> None:
     args = _args(tmp_path)
     sarl = next(x for x in suite.ENTRIES if x.preset == "sarl-2-loaders")
     data, budget = suite.entry_config(sarl, args)
-    assert data["training"]["episodes"] * budget == pytest.approx(2500)
+    assert data["training"]["episodes"] * budget == pytest.approx(5000)
     exp2 = next(x for x in suite.ENTRIES if x.preset == "exp2-restricted")
     ppo = next(x for x in suite.ENTRIES if x.label == "peer: MaskablePPO")
     assert suite.estimated_cost(ppo, args) > suite.estimated_cost(exp2, args)
