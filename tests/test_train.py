@@ -102,7 +102,8 @@ def _cli(*args: str) -> list[str]:
 def test_sigint_saves_and_resume_continues(tmp_path: Path) -> None:
     cfg_file = tmp_path / "tiny.yaml"
     over = {k: dict(v) for k, v in TINY.items()}
-    over["training"].update({"episodes": 200, "checkpoint_every": 1})
+    # A budget it cannot finish: the interrupt must land mid-run even on a slow machine.
+    over["training"].update({"episodes": 100_000, "checkpoint_every": 1})
     base = yaml.safe_load(Path("gantry_sb3/presets/exp2-restricted.yaml").read_text())
     base.update(over)
     cfg_file.write_text(yaml.safe_dump(base))
@@ -122,11 +123,11 @@ def test_sigint_saves_and_resume_continues(tmp_path: Path) -> None:
             break
         time.sleep(0.2)
     proc.send_signal(signal.SIGINT)
-    _out, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130, err
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, f"stdout: {out}\nstderr: {err}"
     state = run.read_state()
     stopped_at = state["episode"]
-    assert state["interrupted"] and 3 <= stopped_at < 200
+    assert state["interrupted"] and 3 <= stopped_at < 100_000
     for i in (0, 1):
         load_model("dqn", run.model_path(i, "checkpoint"))
         assert run.replay_path(i).is_file()
