@@ -24,7 +24,7 @@ area's stations, its neighbours' positions) and can be switched on or off
   13 (ours, not in the study) drive towards a neighbour that is blocked by this loader: a
      head-on drive the line's deadlock rule always cuts short, so it can never succeed. A
      greedy policy that keeps choosing it holds both loaders forever (seen on the
-     all-stations line, docs/results.md); switch it off for the study's exact rule set
+     all-stations line, docs/results-budget0.3.md); switch it off for the study's rules
 
 No rule concerns waiting, so wait stays allowed and the mask is never empty.
 
