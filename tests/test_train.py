@@ -115,6 +115,9 @@ def test_sigint_saves_and_resume_continues(tmp_path: Path) -> None:
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        # A test run started in the background (`cmd &`) inherits SIGINT ignored, and Python
+        # then installs no KeyboardInterrupt handler: give the child Ctrl-C back.
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     run = RunDirectory(root)
     deadline = time.time() + 120
@@ -123,7 +126,11 @@ def test_sigint_saves_and_resume_continues(tmp_path: Path) -> None:
             break
         time.sleep(0.2)
     proc.send_signal(signal.SIGINT)
-    out, err = proc.communicate(timeout=60)
+    try:
+        out, err = proc.communicate(timeout=60)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        raise
     assert proc.returncode == 130, f"stdout: {out}\nstderr: {err}"
     state = run.read_state()
     stopped_at = state["episode"]
