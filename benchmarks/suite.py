@@ -17,7 +17,6 @@ again and it reuses every entry trained with the same settings (``--fresh`` retr
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import math
 import os
@@ -35,6 +34,8 @@ from typing import Any
 import yaml
 
 from gantry_sb3.config import load_raw
+from gantry_sb3.learning.rundir import read_metrics
+from gantry_sb3.sweep import episodes_to_fraction
 
 
 @dataclass(frozen=True)
@@ -101,18 +102,11 @@ def cli(*args: str) -> list[str]:
 
 def episodes_to_95(metrics: Path, window: int = 10) -> tuple[float, float]:
     """First episode (and wall seconds) where the moving average reaches 95% of its best."""
-    with metrics.open() as f:
-        rows = list(csv.DictReader(f))
-    tp = [float(r["throughput_per_hour"]) for r in rows]
-    ma = [
-        sum(tp[max(0, i - window + 1) : i + 1]) / len(tp[max(0, i - window + 1) : i + 1])
-        for i in range(len(tp))
-    ]
-    if not ma or max(ma) <= 0:
+    rows = read_metrics(metrics)
+    e = episodes_to_fraction([r["throughput_per_hour"] for r in rows], window)
+    if e is None:
         return math.nan, math.nan
-    target = 0.95 * max(ma)
-    i = next(i for i, v in enumerate(ma) if v >= target)
-    return float(rows[i]["episode"]), float(rows[i]["wall_seconds"])
+    return rows[e - 1]["episode"], rows[e - 1]["wall_seconds"]
 
 
 def entry_config(e: Entry, args: argparse.Namespace) -> tuple[dict[str, Any], float]:
