@@ -23,7 +23,6 @@ imports this module at start-up.
 
 from __future__ import annotations
 
-import json
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -121,7 +120,7 @@ def load_training_run(path: Path, name: str | None = None) -> TrainingRun:
 
 def _best_episode(run: RunDirectory) -> int | None:
     try:
-        best = int(json.loads(run.state_path.read_text()).get("best_episode", -1))
+        best = int(run.read_state().get("best_episode", -1))
     except (OSError, ValueError, TypeError):
         return None
     # -1 or 0: too few episodes for a moving average, "best" is just the final model
@@ -228,7 +227,7 @@ def _validate_global_view(
     return first or [], counts
 
 
-def _replay_counts(tr: TrainingRun) -> ActionCounts | None:
+def _replay_counts(tr: TrainingRun, names: list[list[str]]) -> ActionCounts | None:
     """Action counts in every agent's saved replay memory, None unless all have one."""
     paths = [tr.run.replay_path(i) for i in range(tr.n_agents)]
     # A single agent's replay holds global actions of every loader: not split here.
@@ -236,7 +235,6 @@ def _replay_counts(tr: TrainingRun) -> ActionCounts | None:
         return None
     from stable_baselines3.common.save_util import load_from_pkl
 
-    names = _local_action_names(tr.config.line)
     per_agent = []
     sizes = []
     for i, p in enumerate(paths):
@@ -270,7 +268,7 @@ def validate(
     else:
         deliveries, counts = _validate_per_loader(tr, models, episodes, hours, seed)
     names = _local_action_names(tr.config.line)
-    actions = _replay_counts(tr) or ActionCounts(
+    actions = _replay_counts(tr, names) or ActionCounts(
         [_counts_by_name(names[i], c) for i, c in enumerate(counts)],
         f"greedy {which.value} model{'' if len(models) == 1 else 's'}, "
         f"{episodes} × {hours:g} h, seed {seed}",
