@@ -241,8 +241,12 @@ def build_trials(
     trials = []
     for point in points:
         varying = [f"{a.key}={a.labels[i]}" for a, i in point if len(a.values) > 1]
+        base = trial_config(preset, config, point, 0, episodes)  # load and validate once
         for k in range(seeds):
-            cfg = trial_config(preset, config, point, k, episodes)
+            seed = base.training.seed + k
+            cfg = base.model_copy(
+                update={"training": base.training.model_copy(update={"seed": seed})}
+            )
             name = _safe("_".join([*varying, f"s{cfg.training.seed}"]))
             labels = tuple((a.key, a.labels[i]) for a, i in point)
             trials.append(Trial(name, labels, cfg.training.seed, cfg))
