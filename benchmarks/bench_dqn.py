@@ -1,15 +1,17 @@
 """
 Decisions per second of MaskedDQN vs plain SB3 DQN, same network, same masked env.
 
-Both run at the study's mean cadence (one gradient step per 20 decisions): MaskedDQN with its
-default probabilistic cadence (p = 5% per decision, plus one step per episode end, target sync
-every 10 episodes), SB3's DQN with ``train_freq=20, gradient_steps=1`` (it has no episode-end
-steps, so MaskedDQN does ~20% more gradient steps on the 100-step episodes here). Variants
-separate the gains: fused Adam (MaskedDQN's default optimizer setting) given to SB3's DQN too,
-MaskedDQN with torch's default Adam, MaskedDQN without episode-end steps. ε is fixed at 0.05,
-so nearly all decisions take the greedy path. Also times single predictions.
+The headline pair runs at equal gradient steps: both learners do one gradient step per 20
+decisions (``train_freq=20, gradient_steps=1``; MaskedDQN with ``**SB3_SCHEDULES``, so it also
+syncs its target every 1000 steps and keeps ε fixed like SB3's DQN), and the benchmark checks
+that their gradient-step counts are equal. The other rows show MaskedDQN's study cadence (one
+step with probability 5% per decision plus one per episode end, target sync every 10 episodes),
+which does about as many gradient steps but not exactly as many (their counts are printed), and
+what fused Adam (MaskedDQN's default optimizer setting) gives SB3's DQN. ε is fixed at 0.05, so
+nearly all decisions take the greedy path. Times are CPU time of the process (the machine is
+shared): the minimum and the median over interleaved repeats. Also times single predictions.
 
-    python benchmarks/bench_dqn.py [--steps 10000] [--repeats 3] [--threads 1]
+    python benchmarks/bench_dqn.py [--steps 10000] [--repeats 5] [--threads 1]
 
 ``make_env()`` is the env factory: the real per-agent view by default (``--env synthetic``).
 """
@@ -17,6 +19,7 @@ so nearly all decisions take the greedy path. Also times single predictions.
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from collections.abc import Callable
 from typing import Any
@@ -28,7 +31,7 @@ from gymnasium import spaces
 from stable_baselines3 import DQN
 from stable_baselines3.common.vec_env import VecEnv
 
-from gantry_sb3.dqn import ActionRestrictions, MaskedDQN
+from gantry_sb3.dqn import SB3_SCHEDULES, ActionRestrictions, MaskedDQN
 
 N_ACTIONS = 8
 OBS_DIM = 24
@@ -124,17 +127,18 @@ COMMON: dict[str, Any] = {
 }
 
 
+# SB3 DQN's cadence: one gradient step per 20 decisions, target sync every 1000 steps, fixed ε
+SB3_CADENCE: dict[str, Any] = {
+    "train_freq": 20,
+    "gradient_steps": 1,
+    "target_update_interval": 1_000,
+    "exploration_initial_eps": 0.05,
+    "exploration_final_eps": 0.05,
+}
+
+
 def make_plain_dqn(**kwargs: Any) -> DQN:
-    return DQN(
-        "MlpPolicy",
-        make_env(),
-        train_freq=20,
-        gradient_steps=1,
-        target_update_interval=1_000,
-        exploration_initial_eps=0.05,
-        exploration_final_eps=0.05,
-        **{**COMMON, **kwargs},
-    )
+    return DQN("MlpPolicy", make_env(), **{**COMMON, **SB3_CADENCE, **kwargs})
 
 
 def make_masked_dqn(**kwargs: Any) -> MaskedDQN:
@@ -148,14 +152,21 @@ def make_masked_dqn(**kwargs: Any) -> MaskedDQN:
     )
 
 
+def make_masked_dqn_sb3_cadence(**kwargs: Any) -> MaskedDQN:
+    # Exactly SB3 DQN's cadence and schedules: the same number of gradient steps
+    return MaskedDQN(
+        "MlpPolicy", make_env(), **{**COMMON, **SB3_SCHEDULES, **SB3_CADENCE, **kwargs}
+    )
+
+
 def time_call(fn: Callable[[], Any], n: int = 5_000) -> float:
-    """Mean µs per call."""
+    """Mean µs of CPU time per call."""
     for _ in range(200):
         fn()
-    start = time.perf_counter()
+    start = time.process_time()
     for _ in range(n):
         fn()
-    return (time.perf_counter() - start) / n * 1e6
+    return (time.process_time() - start) / n * 1e6
 
 
 def time_predictions() -> None:
@@ -191,37 +202,57 @@ def time_predictions() -> None:
         print(f"{name:<62} {time_call(fn):>8.1f}")
 
 
+SB3_BASELINE = "SB3 DQN, train_freq=20"
+MASKED_EQUAL = "MaskedDQN, train_freq=20"
+
+
 def time_learning(steps: int, repeats: int) -> None:
+    fused = {"net_arch": NET_ARCH, "optimizer_kwargs": {"fused": True}}
     models: dict[str, DQN] = {
-        "SB3 DQN, train_freq=20": make_plain_dqn(),
-        "SB3 DQN, train_freq=20, fused Adam": make_plain_dqn(
-            policy_kwargs={"net_arch": NET_ARCH, "optimizer_kwargs": {"fused": True}}
-        ),
-        "MaskedDQN, defaults (fused Adam)": make_masked_dqn(),
-        "MaskedDQN, torch's default Adam": make_masked_dqn(
+        SB3_BASELINE: make_plain_dqn(),
+        MASKED_EQUAL: make_masked_dqn_sb3_cadence(),
+        "SB3 DQN, train_freq=20, fused Adam": make_plain_dqn(policy_kwargs=fused),
+        "MaskedDQN, study cadence (defaults)": make_masked_dqn(),
+        "MaskedDQN, study cadence, default Adam": make_masked_dqn(
             policy_kwargs={"net_arch": NET_ARCH, "optimizer_kwargs": {}}
         ),
-        "MaskedDQN, no episode-end steps": make_masked_dqn(episode_end_gradient_steps=0),
+        "MaskedDQN, study cadence, no episode-end": make_masked_dqn(episode_end_gradient_steps=0),
     }
-    rates: dict[str, list[float]] = {name: [] for name in models}
-    updates: dict[str, int] = {}
+    seconds: dict[str, list[float]] = {name: [] for name in models}
+    updates: dict[str, list[int]] = {name: [] for name in models}
     for model in models.values():
         model.learn(2 * COMMON["learning_starts"])  # past learning_starts, caches warm
-    # Interleaved repeats: other load on the machine hits all variants alike; report the median
+    # Interleaved repeats: other load on the machine hits all variants alike
     for _ in range(repeats):
         for name, model in models.items():
             before = model._n_updates
-            start = time.perf_counter()
+            start = time.process_time()
             model.learn(steps, reset_num_timesteps=False)
-            rates[name].append(steps / (time.perf_counter() - start))
-            updates[name] = model._n_updates - before
-    base = float(np.median(rates["SB3 DQN, train_freq=20"]))
+            seconds[name].append(time.process_time() - start)
+            updates[name].append(model._n_updates - before)
+    if updates[MASKED_EQUAL] != updates[SB3_BASELINE]:
+        raise SystemExit(
+            f"error: gradient steps differ: {updates[MASKED_EQUAL]} vs {updates[SB3_BASELINE]}"
+        )
+
+    def rate(name: str, pick: Callable[[list[float]], float]) -> float:
+        return steps / pick(seconds[name])
+
+    def median(values: list[float]) -> float:
+        return float(np.median(values))
+
     print(
-        f"\n{'learn(), one gradient step per ~20 decisions':<40} {'decisions/s':>12} {'grad steps':>11} {'vs SB3':>7}"
+        f"\nlearn(), {steps} decisions x {repeats} repeats, CPU time"
+        f"\n{'':<42} {'decisions/s':>17} {'vs SB3':>13} {'grad steps':>11}"
+        f"\n{'':<42} {'best':>8} {'median':>8} {'best':>6} {'median':>6} {'per repeat':>11}"
     )
     for name in models:
-        rate = float(np.median(rates[name]))
-        print(f"{name:<40} {rate:>12.0f} {updates[name]:>11d} {rate / base:>6.2f}x")
+        best, med = rate(name, min), rate(name, median)
+        print(
+            f"{name:<42} {best:>8.0f} {med:>8.0f} {best / rate(SB3_BASELINE, min):>5.2f}x"
+            f" {med / rate(SB3_BASELINE, median):>5.2f}x {median(updates[name]):>11.0f}"
+        )
+    print(f"(equal gradient steps: {MASKED_EQUAL!r} and {SB3_BASELINE!r}, checked)")
 
 
 def main() -> None:
@@ -232,7 +263,7 @@ def main() -> None:
         "--steps", type=int, default=10_000, help="timed decisions per algorithm and repeat"
     )
     parser.add_argument(
-        "--repeats", type=int, default=3, help="interleaved repeats (median reported)"
+        "--repeats", type=int, default=5, help="interleaved repeats (best and median reported)"
     )
     parser.add_argument(
         "--threads", type=int, default=1, help="torch intra-op threads (0: torch default)"
@@ -248,8 +279,10 @@ def main() -> None:
     if args.threads > 0:
         th.set_num_threads(args.threads)
     print(f"torch {th.__version__}, {th.get_num_threads()} thread(s)")
+    print("load average (1, 5, 15 min): {:.2f} {:.2f} {:.2f}".format(*os.getloadavg()))
     time_predictions()
     time_learning(args.steps, args.repeats)
+    print("load average (1, 5, 15 min): {:.2f} {:.2f} {:.2f}".format(*os.getloadavg()))
 
 
 if __name__ == "__main__":
