@@ -10,15 +10,18 @@ The study's two changes to deep Q-learning, built on SB3's ``DQN`` by overriding
 2. Duration discount: a step lasts from an agent's request to its next request, so its simulated
    duration d varies; the target is y = r + γ^d · max_a [Q(s', a; θ⁻) − P(s', a)].
 
+Both go through SB3's own extension points: the replay buffer puts γ^d into the samples'
+``discounts`` (the field SB3's n-step buffer fills), which DQN's target already applies; the
+penalty is the only change to DQN's loss.
+
 Plus the study's exploration schedule (ε multiplied by λ at each episode end once training has
 begun), training cadence (a gradient step with probability p after each decision and one at each
 episode end, target sync every N episodes) and a numpy fast path for single decisions.
 
-Env interface (all optional; without it ``MaskedDQN`` behaves like plain SB3 DQN):
-``info["action_mask"]`` (bool, True = allowed), ``info["exploration_mask"]`` (bool, defaults to the
-action mask), ``info["penalty"]`` (float vector P(s), defaults to ``penalty * ~action_mask``) and
-``info["duration"]`` (float, defaults to 1), in step and reset infos; ``env.action_masks()`` is the
-fallback for the current state when the infos lack the keys.
+Env interface (all optional; without it ``MaskedDQN`` behaves like plain SB3 DQN): the info keys
+of :mod:`gantry_sb3.wrappers.info_keys` (``ACTION_MASK``, ``EXPLORATION_MASK``, ``PENALTY``,
+``DURATION``) in step and reset infos; ``env.action_masks()`` is the fallback for the current
+state when the infos lack them.
 
 Several models can learn in one process, each in its own thread: each has its own numpy
 generators, and they can share one ε (``share_exploration``). Call ``torch.set_num_threads(1)``
@@ -27,6 +30,8 @@ in such a process: for these tiny networks intra-op threads only add overhead an
 
 from __future__ import annotations
 
+import io
+import pathlib
 from dataclasses import dataclass
 from typing import Any, ClassVar, NamedTuple, TypeVar
 
@@ -37,12 +42,13 @@ from stable_baselines3 import DQN
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule, TensorDict
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, TensorDict
 from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecNormalize
 from stable_baselines3.dqn.policies import CnnPolicy, DQNPolicy
 
 from gantry_sb3.fast_policy import NumpyQNetwork
+from gantry_sb3.wrappers.info_keys import ACTION_MASK, DURATION, EXPLORATION_MASK, PENALTY
 
 SelfMaskedDQN = TypeVar("SelfMaskedDQN", bound="MaskedDQN")
 
@@ -57,7 +63,11 @@ SB3_SCHEDULES: dict[str, Any] = {
 
 
 class MaskedReplayBufferSamples(NamedTuple):
-    """``ReplayBufferSamples`` (same leading fields) plus penalties of both states and durations."""
+    """
+    ``ReplayBufferSamples`` (same leading fields, so SB3's code reads them as its own) plus the
+    penalty vectors of both states. ``discounts`` holds γ^d when the buffer discounts by
+    duration, else None (DQN then uses γ).
+    """
 
     observations: th.Tensor
     actions: th.Tensor
@@ -67,16 +77,20 @@ class MaskedReplayBufferSamples(NamedTuple):
     discounts: th.Tensor | None
     penalties: th.Tensor
     next_penalties: th.Tensor
-    durations: th.Tensor
 
 
 class MaskedReplayBuffer(ReplayBuffer):
     """
     Replay buffer with entries (s, P(s), a, r, s', P(s'), d): the penalty vectors of both states
-    and the duration of the transition, given to ``add`` by the algorithm.
+    and the duration of the transition, given to ``add`` by the algorithm. Samples carry
+    ``discounts`` γ^d when ``gamma`` is set (``MaskedDQN`` sets it from its own γ unless
+    ``duration_discount=False``).
 
     Samples with its own generator ``rng`` (the model hands it one seeded from its seed), so models
-    sharing a process do not draw from numpy's global stream. Same arguments as ``ReplayBuffer``.
+    sharing a process do not draw from numpy's global stream. Same arguments as ``ReplayBuffer``,
+    plus:
+
+    :param gamma: discount per unit of duration; None: samples carry no discounts (γ per step)
     """
 
     penalties: np.ndarray
@@ -92,6 +106,7 @@ class MaskedReplayBuffer(ReplayBuffer):
         n_envs: int = 1,
         optimize_memory_usage: bool = False,
         handle_timeout_termination: bool = True,
+        gamma: float | None = None,
     ) -> None:
         if not isinstance(action_space, spaces.Discrete):
             raise ValueError("MaskedReplayBuffer needs a Discrete action space")
@@ -106,6 +121,7 @@ class MaskedReplayBuffer(ReplayBuffer):
             optimize_memory_usage=optimize_memory_usage,
             handle_timeout_termination=handle_timeout_termination,
         )
+        self.gamma = gamma
         shape = (self.buffer_size, self.n_envs, int(action_space.n))
         self.penalties = np.zeros(shape, dtype=np.float32)
         self.next_penalties = np.zeros(shape, dtype=np.float32)
@@ -159,6 +175,9 @@ class MaskedReplayBuffer(ReplayBuffer):
         rewards = self._normalize_reward(self.rewards[batch_inds, env_inds].reshape(-1, 1), env)
         # Fancy indexing already copied the data: no second copy into torch
         to_torch = lambda array: self.to_torch(array, copy=False)  # noqa: E731
+        discounts = None
+        if self.gamma is not None:
+            discounts = self.gamma ** to_torch(self.durations[batch_inds, env_inds].reshape(-1, 1))
         return MaskedReplayBufferSamples(
             observations=to_torch(
                 self._normalize_obs(self.observations[batch_inds, env_inds], env)
@@ -167,10 +186,9 @@ class MaskedReplayBuffer(ReplayBuffer):
             next_observations=to_torch(self._normalize_obs(next_obs, env)),
             dones=to_torch(dones.reshape(-1, 1)),
             rewards=to_torch(rewards),
-            discounts=None,
+            discounts=discounts,
             penalties=to_torch(self.penalties[batch_inds, env_inds]),
             next_penalties=to_torch(self.next_penalties[batch_inds, env_inds]),
-            durations=to_torch(self.durations[batch_inds, env_inds].reshape(-1, 1)),
         )
 
 
@@ -211,8 +229,8 @@ class ActionRestrictions:
 
     def read_info(self, i: int, info: dict[str, Any]) -> bool:
         """Set state ``i`` from an info dict; False (nothing changed) if it has no restriction keys."""
-        allowed = info.get("action_mask")
-        penalty = info.get("penalty")
+        allowed = info.get(ACTION_MASK)
+        penalty = info.get(PENALTY)
         if allowed is None and penalty is None:
             return False
         if allowed is None:
@@ -222,7 +240,7 @@ class ActionRestrictions:
             self.penalty[i] = self.penalty_value * ~self.allowed[i]
         else:
             self.penalty[i] = penalty
-        explore = info.get("exploration_mask")
+        explore = info.get(EXPLORATION_MASK)
         # A stricter exploration mask that leaves nothing falls back to the action mask
         self.explore[i] = self.allowed[i] if explore is None or not np.any(explore) else explore
         return True
@@ -282,25 +300,40 @@ class MaskedDQNPolicy(DQNPolicy):
             super().set_training_mode(mode)
 
 
+# DQN arguments whose defaults MaskedDQN changes to the study's; the others keep DQN's defaults
+STUDY_DEFAULTS: dict[str, Any] = {
+    "buffer_size": 100_000,
+    "learning_starts": 10_000,
+    "batch_size": 64,
+    "train_freq": 1,
+    "exploration_final_eps": 0.001,
+    # A 3x32 MLP gains nothing from a GPU, and decisions run in numpy
+    "device": "cpu",
+}
+
+
 class MaskedDQN(DQN):
     """
     DQN with action restrictions as penalties and duration-discounted targets (see module doc).
 
     Defaults follow the study: MLP 3x32 ReLU, batch 64, buffer 10^5, learning_starts 10^4,
-    γ 0.99; ε-decay per episode, gradient step with probability 5% per decision plus one per
-    episode end, target sync every 10 episodes. ``**SB3_SCHEDULES`` restores SB3's step-based
-    cadence and linear ε schedule; without the env keys it then behaves like SB3's DQN.
+    γ 0.99, ε_min 0.001; ε-decay per episode, gradient step with probability 5% per decision plus
+    one per episode end, target sync every 10 episodes. ``**SB3_SCHEDULES`` restores SB3's
+    step-based cadence and linear ε schedule; without the env keys it then behaves like SB3's DQN.
 
-    Arguments shared with ``DQN`` mean the same (``n_steps`` is not supported), except two
-    defaults: ``device="cpu"`` (a 3x32 MLP gains nothing from a GPU, and decisions run in numpy)
-    and Adam with ``fused=True`` unless ``policy_kwargs`` sets an optimizer (same algorithm,
-    step ~4x cheaper for these small tensors; not bit-identical to the unfused one). Additional:
+    Keyword arguments not listed below go to ``DQN`` and mean the same there (``n_steps`` is not
+    supported: the buffer's discounts are the duration discount). Their defaults are DQN's,
+    except those in ``STUDY_DEFAULTS`` (buffer_size, learning_starts, batch_size, train_freq,
+    exploration_final_eps, ``device="cpu"``), ``replay_buffer_class=MaskedReplayBuffer``, and
+    ``policy_kwargs``: net_arch [32, 32, 32] and Adam with ``fused=True`` unless it sets an
+    optimizer (same algorithm, step ~4x cheaper for these small tensors; not bit-identical to
+    the unfused one). The study's own arguments:
 
     :param penalty: P(s, a) of a restricted action when only a bool mask is known (masks given to
-        ``predict``, envs without ``info["penalty"]``). Finite, never inf (0·inf is NaN), and
-        large against the Q-value range: 100 suits rewards of order 1. Greedy selection also
+        ``predict``, envs without the ``PENALTY`` info key). Finite, never inf (0·inf is NaN),
+        and large against the Q-value range: 100 suits rewards of order 1. Greedy selection also
         never picks a disallowed action even if Q-values spread wider than the penalty.
-    :param duration_discount: discount each transition by γ^d with d = ``info["duration"]``
+    :param duration_discount: discount each transition by γ^d with d the ``DURATION`` info key
         (1 when absent); False: plain γ per step
     :param gradient_step_prob: after each decision, do one gradient step with this probability
         (study: 0.05); None: SB3's ``gradient_steps`` per ``train_freq`` rollout (e.g.
@@ -331,22 +364,6 @@ class MaskedDQN(DQN):
         self,
         policy: str | type[DQNPolicy],
         env: GymEnv | str,
-        learning_rate: float | Schedule = 1e-4,
-        buffer_size: int = 100_000,
-        learning_starts: int = 10_000,
-        batch_size: int = 64,
-        tau: float = 1.0,
-        gamma: float = 0.99,
-        train_freq: int | tuple[int, str] = 1,
-        gradient_steps: int = 1,
-        replay_buffer_class: type[MaskedReplayBuffer] | None = None,
-        replay_buffer_kwargs: dict[str, Any] | None = None,
-        optimize_memory_usage: bool = False,
-        target_update_interval: int = 10_000,
-        exploration_fraction: float = 0.1,
-        exploration_initial_eps: float = 1.0,
-        exploration_final_eps: float = 0.001,
-        max_grad_norm: float = 10,
         penalty: float = 100.0,
         duration_discount: bool = True,
         gradient_step_prob: float | None = 0.05,
@@ -356,44 +373,28 @@ class MaskedDQN(DQN):
         epsilon: SharedEpsilon | None = None,
         drive_exploration: bool = True,
         fast_inference: bool = True,
-        stats_window_size: int = 100,
-        tensorboard_log: str | None = None,
-        policy_kwargs: dict[str, Any] | None = None,
-        verbose: int = 0,
-        seed: int | None = None,
-        device: th.device | str = "cpu",
         _init_setup_model: bool = True,
+        **kwargs: Any,
     ) -> None:
         if not np.isfinite(penalty):
             raise ValueError("penalty must be finite (0 * inf is NaN)")
-        if gradient_step_prob is None and gradient_steps < 0 and episode_end_gradient_steps > 0:
+        if kwargs.get("n_steps", 1) != 1:
+            raise ValueError("MaskedDQN does not support n_steps: its discounts are γ^duration")
+        if (
+            gradient_step_prob is None
+            and kwargs.get("gradient_steps", 1) < 0
+            and episode_end_gradient_steps > 0
+        ):
             raise ValueError("episode_end_gradient_steps needs gradient_steps >= 0")
-        super().__init__(
-            policy,
-            env,
-            learning_rate=learning_rate,
-            buffer_size=buffer_size,
-            learning_starts=learning_starts,
-            batch_size=batch_size,
-            tau=tau,
-            gamma=gamma,
-            train_freq=train_freq,
-            gradient_steps=gradient_steps,
-            replay_buffer_class=replay_buffer_class or MaskedReplayBuffer,
-            replay_buffer_kwargs=replay_buffer_kwargs,
-            optimize_memory_usage=optimize_memory_usage,
-            target_update_interval=target_update_interval,
-            exploration_fraction=exploration_fraction,
-            exploration_initial_eps=exploration_initial_eps,
-            exploration_final_eps=exploration_final_eps,
-            max_grad_norm=max_grad_norm,
-            stats_window_size=stats_window_size,
-            tensorboard_log=tensorboard_log,
-            policy_kwargs=_default_policy_kwargs(policy_kwargs),
-            verbose=verbose,
-            seed=seed,
-            device=device,
-            _init_setup_model=False,
+        kwargs = {**STUDY_DEFAULTS, **kwargs}
+        kwargs["replay_buffer_class"] = kwargs.get("replay_buffer_class") or MaskedReplayBuffer
+        kwargs["policy_kwargs"] = _default_policy_kwargs(kwargs.get("policy_kwargs"))
+        # DQN.__init__ resets exploration_rate to 0 through the property: give it a holder of
+        # its own, replaced below (an ``epsilon`` passed in keeps its value)
+        self.epsilon = SharedEpsilon()
+        super().__init__(policy, env, _init_setup_model=False, **kwargs)
+        self.epsilon = (
+            epsilon if epsilon is not None else SharedEpsilon(self.exploration_initial_eps)
         )
         self.penalty = penalty
         self.duration_discount = duration_discount
@@ -401,7 +402,6 @@ class MaskedDQN(DQN):
         self.episode_end_gradient_steps = episode_end_gradient_steps
         self.target_update_episodes = target_update_episodes
         self.exploration_decay = exploration_decay
-        self.epsilon = epsilon if epsilon is not None else SharedEpsilon(exploration_initial_eps)
         self.drive_exploration = drive_exploration
         self.fast_inference = fast_inference
         # Gradient steps owed to the study's cadence, consumed by the next train() call
@@ -409,6 +409,10 @@ class MaskedDQN(DQN):
         self._n_episodes = 0
         # Episodes that ended in the last env step (set by _store_transition, used by _on_step)
         self._n_done = 0
+        # The model's own generators (exploration and cadence, replay sampling): set by
+        # set_random_seed, or restored by load()
+        self._rng: np.random.Generator | None = None
+        self._replay_rng: np.random.Generator | None = None
         self._restrictions: ActionRestrictions | None = None
         self._next_restrictions: ActionRestrictions | None = None
         self._durations: np.ndarray | None = None
@@ -427,8 +431,7 @@ class MaskedDQN(DQN):
 
     @exploration_rate.setter
     def exploration_rate(self, value: float) -> None:
-        # DQN.__init__ sets this before self.epsilon exists: park it in a throwaway holder
-        self.__dict__.setdefault("epsilon", SharedEpsilon()).value = value
+        self.epsilon.value = value
 
     @property
     def gradient_steps(self) -> int:
@@ -454,23 +457,52 @@ class MaskedDQN(DQN):
 
     # -- setup, seeding, save/load ------------------------------------------------------------
 
+    @classmethod
+    def load(  # type: ignore[override]
+        cls: type[SelfMaskedDQN],
+        path: str | pathlib.Path | io.BufferedIOBase,
+        env: GymEnv | None = None,
+        device: th.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        **kwargs: Any,
+    ) -> SelfMaskedDQN:
+        """SB3's ``load``; ``exploration_rate`` and ``gradient_steps`` may be among ``kwargs``."""
+        # SB3 writes kwargs straight into the instance dict, where a property never sees them
+        through_properties = {
+            name: kwargs.pop(name)
+            for name in ("exploration_rate", "gradient_steps")
+            if name in kwargs
+        }
+        model = super().load(
+            path, env, device, custom_objects, print_system_info, force_reset, **kwargs
+        )
+        for name, value in through_properties.items():
+            setattr(model, name, value)
+        return model
+
     def _setup_model(self) -> None:
-        # SB3's load() passes extra kwargs through __dict__, where properties never see them
-        for name in ("gradient_steps", "exploration_rate"):
-            if name in self.__dict__:
-                setattr(self, name, self.__dict__.pop(name))
         if not issubclass(self.replay_buffer_class, MaskedReplayBuffer):  # type: ignore[arg-type]
             raise ValueError("MaskedDQN needs a MaskedReplayBuffer (sub)class")
         if isinstance(self.observation_space, spaces.Dict):
             raise ValueError("MaskedDQN does not support Dict observation spaces")
+        # γ^d in the samples' discounts, as SB3 hands γ to its n-step buffer
+        self.replay_buffer_kwargs = {
+            **self.replay_buffer_kwargs,
+            "gamma": self._duration_gamma(),
+        }
         # Generators restored by load() must survive the reseeding in super()._setup_model()
-        saved_rngs = self.__dict__.get("_rng"), self.__dict__.get("_replay_rng")
+        restored = self._rng, self._replay_rng
         super()._setup_model()
-        if saved_rngs[0] is not None and saved_rngs[1] is not None:
-            self._rng, self._replay_rng = saved_rngs
+        if restored[0] is not None and restored[1] is not None:
+            self._rng, self._replay_rng = restored
         self.replay_buffer.rng = self._replay_rng
         use_fast = self.fast_inference and NumpyQNetwork.supports(self.q_net)
         self._fast_q = NumpyQNetwork(self.q_net) if use_fast else None
+
+    def _duration_gamma(self) -> float | None:
+        return self.gamma if self.duration_discount else None
 
     def set_random_seed(self, seed: int | None = None) -> None:
         """Seed SB3's generators and this model's own ones (exploration, cadence, replay)."""
@@ -496,6 +528,8 @@ class MaskedDQN(DQN):
         super().load_replay_buffer(path, truncate_last_traj)
         # Sampling continues the model's generator (saved with the model), not the pickled copy
         self.replay_buffer.rng = self._replay_rng
+        # The model's γ decides the discounts (buffers pickled before they held γ lack it)
+        self.replay_buffer.gamma = self._duration_gamma()
 
     def _excluded_save_params(self) -> list[str]:
         # The numpy mirror only holds views of the policy's weights; it is rebuilt on load
@@ -606,7 +640,7 @@ class MaskedDQN(DQN):
         # P(s'): for an env whose episode ended, its step info still describes the terminal state
         unknown = []
         for i, info in enumerate(infos):
-            self._durations[i] = info.get("duration", 1.0)
+            self._durations[i] = info.get(DURATION, 1.0)
             if not following.read_info(i, info):
                 following.clear(i)
                 if not dones[i]:
@@ -693,16 +727,25 @@ class MaskedDQN(DQN):
     # -- learning -------------------------------------------------------------------------------
 
     def _td_target(self, replay_data: MaskedReplayBufferSamples) -> th.Tensor:
-        """y = r + γ^d · max_a [Q(s', a; θ⁻) − P(s', a)] (γ per step without duration discount)."""
+        """
+        y = r + γ' · max_a [Q(s', a; θ⁻) − P(s', a)]: DQN's target with the penalty in the max;
+        γ' is the sample's discount γ^d, or γ per step when the buffer gives none (as in DQN).
+        """
+        discounts = replay_data.discounts if replay_data.discounts is not None else self.gamma
         with th.no_grad():
             next_q_values = (
                 self.q_net_target(replay_data.next_observations) - replay_data.next_penalties
             )
             next_q_values, _ = next_q_values.max(dim=1, keepdim=True)
-            discounts = self.gamma**replay_data.durations if self.duration_discount else self.gamma
             return replay_data.rewards + (1 - replay_data.dones) * discounts * next_q_values
 
     def train(self, gradient_steps: int, batch_size: int = 100) -> None:
+        """
+        DQN's ``train`` with the penalty on both sides of the loss. DQN computes its target and
+        Q(s, a) inline, with no hook between the networks and the loss, and the penalty enters
+        both: max over Q(s', ·; θ⁻) − P(s') in the target, and Q(s, a) − P(s, a) compared with
+        it. The discounts come from the samples, as in DQN.
+        """
         self._due_gradient_steps = 0
         if gradient_steps <= 0:
             return
@@ -779,6 +822,7 @@ class MaskedDQN(DQN):
 
 __all__ = [
     "SB3_SCHEDULES",
+    "STUDY_DEFAULTS",
     "ActionRestrictions",
     "MaskedDQN",
     "MaskedDQNPolicy",

@@ -250,11 +250,11 @@ def test_target_uses_masked_max(duration_discount: bool) -> None:
         next_observations=obs,
         dones=th.tensor([[0.0], [0.0], [1.0]]),
         rewards=th.tensor([[0.5], [0.5], [2.0]]),
-        discounts=None,
+        # γ^d of durations 2, 1, 4, as the buffer gives them; None: γ per step
+        discounts=th.tensor([[0.81], [0.9], [0.9**4]]) if duration_discount else None,
         penalties=th.zeros(3, 3),
         # action 0 (the unmasked argmax, Q = 5) is restricted in s' of the first two rows
         next_penalties=th.tensor([[100.0, 0.0, 0.0], [100.0, 0.0, 100.0], [100.0, 100.0, 100.0]]),
-        durations=th.tensor([[2.0], [1.0], [4.0]]),
     )
     y = model._td_target(batch).squeeze(1).numpy()
     g0 = 0.9**2 if duration_discount else 0.9
@@ -262,10 +262,7 @@ def test_target_uses_masked_max(duration_discount: bool) -> None:
     assert abs(y[0] - (0.5 + g0 * 5.0)) > 1.0  # what an unmasked max would give
 
 
-def test_target_through_the_buffer() -> None:
-    model = masked_dqn(WorkedExampleEnv(), gamma=0.9)
-    _constant_target_net(model, [5.0, 1.0, 3.0])
-    buf = model.replay_buffer
+def _add_transition(buf: MaskedReplayBuffer, duration: float) -> None:
     obs = np.eye(4, dtype=np.float32)[[A]]
     buf.add(
         obs,
@@ -276,10 +273,54 @@ def test_target_through_the_buffer() -> None:
         [{}],
         penalties=np.zeros((1, 3)),
         next_penalties=np.array([[100.0, 0.0, 0.0]]),
-        durations=np.array([2.0]),
+        durations=np.array([duration]),
     )
-    y = model._td_target(buf.sample(8)).numpy()
-    np.testing.assert_allclose(y, 0.5 + 0.81 * 3.0, rtol=1e-6)
+
+
+@pytest.mark.parametrize("duration_discount", [True, False])
+def test_target_through_the_buffer(duration_discount: bool) -> None:
+    model = masked_dqn(WorkedExampleEnv(), gamma=0.9, duration_discount=duration_discount)
+    _constant_target_net(model, [5.0, 1.0, 3.0])
+    buf = model.replay_buffer
+    assert buf.gamma == (0.9 if duration_discount else None)
+    _add_transition(buf, 2.0)
+    sample = buf.sample(8)
+    if duration_discount:
+        assert sample.discounts is not None
+        np.testing.assert_allclose(sample.discounts.numpy(), 0.81, rtol=1e-6)
+    else:
+        assert sample.discounts is None  # DQN's γ per step
+    y = model._td_target(sample).numpy()
+    np.testing.assert_allclose(y, 0.5 + (0.81 if duration_discount else 0.9) * 3.0, rtol=1e-6)
+
+
+def test_penalty_free_train_is_sb3s_train() -> None:
+    # Without penalties, MaskedDQN's train is SB3's DQN.train on the same samples, γ^d included:
+    # the buffer's discounts are the field SB3's own target reads
+    ours, sb3, per_step = (masked_dqn(RandomMaskEnv(), gamma=0.9, batch_size=16) for _ in range(3))
+    per_step.replay_buffer.gamma = None  # what duration_discount=False gives
+    for model in (ours, sb3, per_step):
+        rows = np.random.default_rng(1)
+        for _ in range(50):
+            obs, next_obs = rows.normal(size=(2, 1, 6)).astype(np.float32)
+            model.replay_buffer.add(
+                obs,
+                next_obs,
+                rows.integers(5, size=1),
+                rows.normal(size=1),
+                rows.random(1) < 0.2,
+                [{}],
+                durations=rows.uniform(0.5, 30.0, size=1),
+            )
+        model.set_logger(configure(None, [""]))
+    MaskedDQN.train(ours, 20, ours.batch_size)
+    DQN.train(sb3, 20, sb3.batch_size)
+    DQN.train(per_step, 20, per_step.batch_size)
+    assert ours._n_updates == sb3._n_updates == 20
+    for p_ours, p_sb3 in zip(ours.policy.parameters(), sb3.policy.parameters(), strict=True):
+        assert th.equal(p_ours, p_sb3)
+    # The durations (0.5 to 30) made a difference: γ per step learns something else
+    assert not th.equal(next(ours.policy.parameters()), next(per_step.policy.parameters()))
 
 
 # -- masks in every action path ---------------------------------------------------------------
@@ -607,6 +648,37 @@ def test_save_load_round_trip_and_continue(tmp_path: Path) -> None:
     loaded.learn(200, reset_num_timesteps=False)
     assert loaded.num_timesteps == steps + 200 and loaded._n_updates > updates
     assert loaded.replay_buffer.pos == 500
+
+
+def test_load_kwargs_and_buffer_discounts(tmp_path: Path) -> None:
+    model = masked_dqn(RandomMaskEnv(), learning_starts=50, gamma=0.95)
+    model.learn(100)
+    model.save(tmp_path / "model.zip")
+    del model.replay_buffer.gamma  # as pickled before the buffer held γ
+    model.save_replay_buffer(tmp_path / "replay.pkl")
+
+    # load()'s kwargs reach ε and the cadence, which live behind properties
+    loaded = MaskedDQN.load(
+        tmp_path / "model.zip",
+        env=RandomMaskEnv(),
+        exploration_rate=0.25,
+        gradient_steps=3,
+        gradient_step_prob=None,
+    )
+    assert loaded.exploration_rate == loaded.epsilon.value == 0.25
+    assert loaded.gradient_steps == 3 and loaded.gradient_step_prob is None
+    assert loaded.replay_buffer.gamma == 0.95
+    loaded.load_replay_buffer(tmp_path / "replay.pkl")
+    assert loaded.replay_buffer.gamma == 0.95
+    assert loaded.replay_buffer.sample(4).discounts is not None
+
+    per_step = MaskedDQN.load(tmp_path / "model.zip", duration_discount=False)
+    assert per_step.replay_buffer.gamma is None
+
+
+def test_rejects_n_steps() -> None:
+    with pytest.raises(ValueError, match="n_steps"):
+        masked_dqn(RandomMaskEnv(), n_steps=3)
 
 
 # -- SB3 compatibility ------------------------------------------------------------------------

@@ -1,0 +1,31 @@
+"""
+The info keys through which an env tells a learner about action restrictions and durations.
+
+The contract between the envs (``AgentView``, ``GlobalView``, the PettingZoo env) and
+``gantry_sb3.dqn.MaskedDQN``; every key is optional, and an env without them is a plain
+Gymnasium env (MaskedDQN then behaves like SB3's DQN). All of them describe the state the info
+comes with: the first state in ``reset`` infos, the state reached in ``step`` infos (for the
+last step of an episode, the terminal state, not the next episode's first one).
+
+- ``ACTION_MASK``: bool array of shape (n_actions,), True = allowed. Greedy selection never
+  picks a disallowed action. Default: derived from ``PENALTY`` (allowed where it is 0), else
+  the env's ``action_masks()``, else all actions allowed.
+- ``EXPLORATION_MASK``: bool array of shape (n_actions,), the actions random exploration may
+  pick, a subset of the allowed ones. Default (also when it allows none): the action mask.
+- ``PENALTY``: float array P(s) of shape (n_actions,), a large finite value for each restricted
+  action and 0 for allowed ones; the learner uses Q(s, ·) − P(s). Default: the learner's
+  ``penalty`` times ``~ACTION_MASK``.
+- ``DURATION``: float, the simulated time the step took, from the agent's request to its next
+  one (step infos only); the learner discounts the transition by γ^duration. Default: 1.
+
+This module imports nothing, so envs and learners can share it without depending on each other.
+"""
+
+from __future__ import annotations
+
+ACTION_MASK = "action_mask"
+EXPLORATION_MASK = "exploration_mask"
+PENALTY = "penalty"
+DURATION = "duration"
+
+__all__ = ["ACTION_MASK", "DURATION", "EXPLORATION_MASK", "PENALTY"]
