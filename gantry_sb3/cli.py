@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import json
+import math
 import sys
 from enum import Enum
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, NoReturn
+from typing import TYPE_CHECKING, Annotated, Any, NoReturn
 
 import typer
 
@@ -39,12 +40,23 @@ JsonOpt = Annotated[bool, typer.Option("--json", help="print one JSON object")]
 
 
 def _line_config(preset: str | None, config: Path | None) -> LineConfig:
-    from gantry_sb3.config import load_line_config
+    """The line of a preset or file, validated with the file's other sections, as `train` does."""
+    from gantry_sb3.learning.config import load_run_config
 
     try:
-        return load_line_config(preset, config)
+        return load_run_config(preset, config).line
     except ConfigError as exc:
         fail(str(exc))
+
+
+def _check_hours(hours: float) -> None:
+    if not math.isfinite(hours):
+        fail(f"--hours must be a finite number of hours, got {hours}")
+
+
+def _check_seed(seed: int) -> None:
+    if seed < 0:  # numpy's seed sequences take no negative entropy
+        fail(f"--seed must be 0 or more, got {seed}")
 
 
 class Policy(str, Enum):
@@ -76,6 +88,8 @@ def simulate(
     from gantry_sb3.sim import FifoController, HeuristicController, Line, RandomController
     from gantry_sb3.stats import summarize
 
+    _check_hours(hours)
+    _check_seed(seed)
     cfg = _line_config(preset, config)
     line = Line(cfg, seed=seed)
     results = []
@@ -423,6 +437,7 @@ def evaluate(
 ) -> None:
     """Validate saved models greedily (masks applied) against FIFO, heuristic, random and the bound."""
     from gantry_sb3.bound import throughput_bound
+    from gantry_sb3.config import DEFAULT_PRESET
     from gantry_sb3.evaluation import (
         MaskedRandom,
         check_spaces,
@@ -431,13 +446,19 @@ def evaluate(
         run_episodes,
     )
     from gantry_sb3.learning.config import load_run_config, run_config_from_file
-    from gantry_sb3.learning.rundir import RunDirectory, atomic_write_text
+    from gantry_sb3.learning.rundir import RunDirectory
     from gantry_sb3.sim import FifoController, HeuristicController
 
+    _check_hours(hours)
+    _check_seed(seed)
     try:
-        if (run_dir is None) == (not agent):
+        if run_dir is None and not agent:
+            fail("give a run directory or --agent zips (one per loader)")
+        if run_dir is not None and agent:
             fail("give a run directory or --agent zips (one per loader), not both")
         run = None
+        line_source = str(config) if config is not None else f"preset {preset or DEFAULT_PRESET}"
+        own_line = False
         if run_dir is not None:
             run = RunDirectory(run_dir)
             if not run.config_path.is_file():
@@ -448,8 +469,13 @@ def evaluate(
             if not paths or not any(p.is_file() for p in paths):
                 fail(f"{run_dir} has no {model.value} models (agent_<i>/{model.value}.zip)")
             sarl = cfg.training.sarl
+            own_line = True
             if preset is not None or config is not None:  # the run's agents on another line
-                cfg = cfg.model_copy(update={"line": load_run_config(preset, config).line})
+                other = load_run_config(preset, config).line
+                own_line = other == cfg.line
+                cfg = cfg.model_copy(update={"line": other})
+            else:
+                line_source = str(run.config_path)
         else:
             paths = list(agent or [])
             sarl = False
@@ -469,6 +495,8 @@ def evaluate(
     out = {
         "models": [str(p) for p in paths],
         "model": model.value if run_dir is not None else "given",
+        "line": line_source,
+        "own_line": own_line,
         "episodes": episodes,
         "hours": hours,
         "seed": seed,
@@ -478,10 +506,9 @@ def evaluate(
         "random_throughput_per_hour": random.throughput_per_hour.as_dict(),
         "upper_bound_per_hour": bound.per_hour,
     }
-    if run is not None:
-        atomic_write_text(run.root / f"evaluation_{model.value}.json", json.dumps(out, indent=2))
+    saved = _save_evaluation(run, model.value, out) if run is not None else None
     if json_out:
-        typer.echo(json.dumps(out))
+        typer.echo(json.dumps({**out, "saved_to": saved[0] if saved else None}))
         return
     typer.echo(
         f"{len(models)} model(s), {episodes} episode(s) of {hours:g} h, seeds {seed}..{seed + episodes - 1}"
@@ -502,6 +529,35 @@ def evaluate(
     typer.echo(f"heuristic  {heuristic.throughput_per_hour}")
     typer.echo(f"random     {random.throughput_per_hour} (masked)")
     typer.echo(f"bound      {bound.per_hour:.1f} ({bound.binding})")
+    if saved is not None:
+        typer.echo(saved[1])
+
+
+def _save_evaluation(run: RunDirectory, model: str, out: dict[str, Any]) -> tuple[str | None, str]:
+    """Keep the run's validation: ``evaluation_<model>.json`` holds its own-line evaluation
+    covering the most simulated time (episodes x hours; the newest among equals).
+
+    Evaluations on another line, and shorter ones, are reported but not saved. A file without
+    ``own_line`` (older versions wrote every evaluation there, on any line) is replaced.
+    Returns the path written (or None) and a sentence saying what happened.
+    """
+    from gantry_sb3.learning.rundir import atomic_write_text
+
+    path = run.root / f"evaluation_{model}.json"
+    if not out["own_line"]:
+        return None, f"not saved into the run: {out['line']} is not the run's line"
+    try:
+        old = json.loads(path.read_text())
+        old_hours = float(old["episodes"]) * float(old["hours"]) if old["own_line"] else 0.0
+    except (OSError, ValueError, KeyError, TypeError):  # none yet, or unreadable: replace it
+        old_hours = 0.0
+    if out["episodes"] * out["hours"] < old_hours:
+        return None, (
+            f"not saved: {path} holds a longer validation "
+            f"({old['episodes']} episodes of {old['hours']:g} h)"
+        )
+    atomic_write_text(path, json.dumps(out, indent=2))
+    return str(path), f"saved {path}"
 
 
 def _register_optional_commands() -> None:

@@ -11,6 +11,7 @@ from gantry_sb3.presets import ConfigError, load_config_file, load_preset
 from gantry_sb3.sim.config import LineConfig
 
 SECTIONS = ("description", "line", "env", "agent", "training")
+DEFAULT_PRESET = "exp2-restricted"  # without --preset and --config
 
 M = TypeVar("M", bound=BaseModel)
 
@@ -44,7 +45,7 @@ def load_raw(
     if config is not None:
         data, origin = load_config_file(config), str(config)
     else:
-        name = preset or "exp2-restricted"
+        name = preset or DEFAULT_PRESET
         data, origin = load_preset(name), f"preset {name}"
     unknown = sorted(set(data) - set(SECTIONS))
     if unknown:

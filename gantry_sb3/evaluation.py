@@ -76,9 +76,13 @@ def run_episodes(
     total_h = sum(r.sim_time for r in results) / 3600.0
     return Evaluation(
         throughput_per_hour=summarize([r.throughput_per_hour for r in results]),
-        actions_per_hour=[sum(sum(r.actions[i].values()) for r in results) / total_h for i in range(n)],
+        actions_per_hour=[
+            sum(sum(r.actions[i].values()) for r in results) / total_h for i in range(n)
+        ],
         invalid_per_hour=[sum(r.invalid[i] for r in results) / total_h for i in range(n)],
-        blocked_fraction=[sum(r.blocked_time[i] for r in results) / (total_h * 3600.0) for i in range(n)],
+        blocked_fraction=[
+            sum(r.blocked_time[i] for r in results) / (total_h * 3600.0) for i in range(n)
+        ],
         destroyed_per_hour=sum(r.destroyed for r in results) / total_h,
         episodes=results,
     )
@@ -110,7 +114,9 @@ class MaskedRandom:
     def reset(self, line: Line) -> None:
         if line is not self._line:
             self._line = line
-            self._rules = [ActionRules(line, i, self.env_config.restrictions) for i in range(line.n_loaders)]
+            self._rules = [
+                ActionRules(line, i, self.env_config.restrictions) for i in range(line.n_loaders)
+            ]
 
     def decide(self, line: Line, loader: int) -> int:
         self.reset(line)
@@ -137,7 +143,9 @@ class GlobalModelController:
             return
         self._line = line
         self._obs = global_observation(line)
-        self._rules = [ActionRules(line, i, self.env_config.restrictions) for i in range(line.n_loaders)]
+        self._rules = [
+            ActionRules(line, i, self.env_config.restrictions) for i in range(line.n_loaders)
+        ]
         self._who = np.eye(line.n_loaders, dtype=np.float32)
         self._mask = np.zeros(line.actions.n, dtype=bool)
 
@@ -154,14 +162,21 @@ class GlobalModelController:
 
 def zip_algo(path: Path) -> str:
     """The algorithm that saved an SB3 zip; ConfigError for a missing or corrupt file."""
+    if path.is_dir():
+        hint = " (a run directory: `evaluate RUN`)" if (path / "config.yaml").is_file() else ""
+        raise ConfigError(f"model {path} is a directory, not a zip{hint}")
     if not path.is_file():
         raise ConfigError(f"model {path} does not exist")
     try:
         with zipfile.ZipFile(path) as z:
             data = json.loads(z.read("data"))
+        if not isinstance(data, dict) or not isinstance(data.get("policy_class"), dict):
+            raise ValueError("its data holds no policy_class object")
         module = data["policy_class"]["__module__"]
-    except (zipfile.BadZipFile, KeyError, ValueError) as exc:
-        raise ConfigError(f"model {path} is not a readable SB3 zip ({exc})") from exc
+    except (zipfile.BadZipFile, KeyError, ValueError, TypeError, OSError, EOFError) as exc:
+        # ValueError covers bad JSON and bad UTF-8; OSError and EOFError truncated members.
+        detail = " ".join(str(exc).split()) or type(exc).__name__
+        raise ConfigError(f"model {path} is not a readable SB3 zip ({detail})") from exc
     if module not in _POLICY_MODULES:
         raise ConfigError(f"model {path}: unknown policy class module {module!r}")
     return _POLICY_MODULES[module]
@@ -178,30 +193,47 @@ def load_agent(path: Path) -> Any:
         raise ConfigError(f"model {path} could not be loaded: {exc}") from exc
 
 
-def check_spaces(models: Sequence[Any], line_config: LineConfig, env_config: EnvConfig, sarl: bool) -> None:
+def check_spaces(
+    models: Sequence[Any], line_config: LineConfig, env_config: EnvConfig, sarl: bool
+) -> None:
     """Each model's spaces must fit its loader on this line: say which agent and which sizes."""
     line = Line(line_config, 0)
+    per_agent = []
+    for i in range(line.n_loaders):
+        obs = make_observation(env_config.observation, line, i)
+        per_agent.append((obs.size, ActionRules(line, i, env_config.restrictions).actions.n))
     if sarl:
         if len(models) != 1:
             raise ConfigError(f"a single-agent run has one model, got {len(models)}")
-        want_obs = global_observation(line).size + line.n_loaders
-        want_act = line.actions.n
-        wants = [(want_obs, want_act)]
-    else:
-        if len(models) != line.n_loaders:
-            raise ConfigError(f"{len(models)} model(s) for a line with {line.n_loaders} loaders")
-        wants = []
-        for i in range(line.n_loaders):
-            obs = make_observation(env_config.observation, line, i)
-            wants.append((obs.size, ActionRules(line, i, env_config.restrictions).actions.n))
-    for i, (model, (n_obs, n_act)) in enumerate(zip(models, wants, strict=True)):
-        got_obs = int(np.prod(model.observation_space.shape))
-        got_act = int(model.action_space.n)
+        want = (global_observation(line).size + line.n_loaders, line.actions.n)
+        got = _spaces(models[0])
+        if got != want:
+            fits = [i for i, w in enumerate(per_agent) if w == got]
+            what = (
+                f"the size of loader {fits[0] + 1}'s per-agent model: give one zip per loader"
+                if fits
+                else "neither fits this line"
+            )
+            raise ConfigError(
+                f"one model for a line with {line.n_loaders} loaders is a single-agent (global "
+                f"view) model, which needs {want[0]} observations and {want[1]} actions; this one "
+                f"has {got[0]} and {got[1]}, {what}"
+            )
+        return
+    if len(models) != line.n_loaders:
+        raise ConfigError(f"{len(models)} model(s) for a line with {line.n_loaders} loaders")
+    for i, (model, (n_obs, n_act)) in enumerate(zip(models, per_agent, strict=True)):
+        got_obs, got_act = _spaces(model)
         if (got_obs, got_act) != (n_obs, n_act):
             raise ConfigError(
                 f"agent {i}: model has {got_obs} observations and {got_act} actions, "
                 f"the line's loader {i + 1} needs {n_obs} and {n_act}"
             )
+
+
+def _spaces(model: Any) -> tuple[int, int]:
+    """Observation size and action count of a loaded model."""
+    return int(np.prod(model.observation_space.shape)), int(model.action_space.n)
 
 
 def evaluate_agents(

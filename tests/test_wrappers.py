@@ -742,9 +742,9 @@ def test_threaded_views_are_deterministic() -> None:
     assert a == b
     for log in a:
         assert sum(1 for row in log if row[-1]) == 3  # three episodes, each ends truncated
-        # Every action takes time; only a request landing exactly on the horizon gets a
-        # zero-length, truncated last step.
-        assert all(row[4] > 0 or (row[6] and row[5] == THREAD_ENV.episode_seconds) for row in log)
+        # Every transition takes time, the last one too: a request landing exactly on the
+        # horizon ends the episode (seed 11 has one for agent 0), no step of length 0 follows.
+        assert all(row[4] > 0 for row in log)
     # Every transition of agent i starts where its previous one ended (its own requests).
     for log in a:
         for prev, row in itertools.pairwise(log):

@@ -9,8 +9,13 @@ the line's :class:`~gantry_sb3.rewards.RewardCalculator`); ``info["duration"]`` 
 time the transition took (for SMDP discounting).
 
 Episodes last ``EnvConfig.episode_minutes`` of simulated time and end with ``truncated=True``
-(never ``terminated``: the line runs on, the task is continuing). The action cut off by the end
-earns 0; its duration is the time since the last request.
+(never ``terminated``: the line runs on, the task is continuing). The final transition lasts
+from the last request to the end: an action still running then is cut off and earns 0; one
+that completed exactly at the end keeps its reward (the episode ends on that request, with no
+step of length 0 after it).
+
+Actions are local ids ``0 .. action_space.n - 1``: Python or numpy integers, or a 0-d or
+one-element integer array (as SB3 passes them); anything else raises ValueError or TypeError.
 
 ``info`` keys (step): ``duration``, ``sim_time``, ``reward_type`` (RewardType name),
 ``valid`` (the simulator did what the action says), ``throughput_per_hour`` (running),
@@ -29,7 +34,7 @@ import numpy as np
 from gymnasium import spaces
 
 from gantry_sb3.restrictions import ActionRules
-from gantry_sb3.sim.line import RewardType
+from gantry_sb3.sim.line import Completion, RewardType, index_of
 
 from .observation import make_observation
 from .shared import SharedLine
@@ -56,6 +61,7 @@ class AgentView(gym.Env):
         self._obs = make_observation(cfg.observation, line, loader)
         self.observation_space = self._obs.space
         self.action_space = spaces.Discrete(self.actions.n)
+        self._n_actions = self.actions.n
         self._to_global = self.actions.to_global
         self._penalty = float(cfg.penalty)
         self._rewards = shared.rewards
@@ -76,6 +82,9 @@ class AgentView(gym.Env):
         return obs, self._mask_info({"sim_time": line.time})
 
     def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        n = self._n_actions
+        if type(action) is not int or not 0 <= action < n:  # cheap check first: the hot path
+            action = index_of(action, n, "action")
         if not self._in_episode:
             self.shared._raise_if_aborted()
             if self._end_pending or self.shared._stopped:  # return promptly, truncated
@@ -84,7 +93,7 @@ class AgentView(gym.Env):
             raise RuntimeError("step() before reset() or after the episode ended")
         i = self.loader
         line = self._line
-        if self.shared._step_turn(i, self._to_global[int(action)]):
+        if self.shared._step_turn(i, self._to_global[action]):
             c = line.completion[i]
             reward = self._rewards.reward(i, c)
             self._t_request = line.time
@@ -98,9 +107,12 @@ class AgentView(gym.Env):
                 "throughput_per_hour": line.finished * 3600.0 / t if t > 0 else 0.0,
             }
             return obs, reward, False, False, self._mask_info(info)
-        # Episode end (or stop): the action is unfinished and earns nothing yet.
+        # Episode end (or stop). An action that completed exactly at the end keeps its reward;
+        # one still running is unfinished and earns nothing.
         self._in_episode = False
-        return self._observe(), 0.0, False, True, self._end_info()
+        done = None if self.shared._stopped else line.pending_completion(i)
+        reward = self._rewards.reward(i, done) if done is not None else 0.0
+        return self._observe(), reward, False, True, self._end_info(done)
 
     @property
     def n_loaders(self) -> int:
@@ -140,14 +152,14 @@ class AgentView(gym.Env):
         info["penalty"] = rules.penalty(self._penalty)
         return info
 
-    def _end_info(self) -> dict[str, Any]:
+    def _end_info(self, done: Completion | None = None) -> dict[str, Any]:
         line = self._line
         t = line.time
         info = {
             "duration": t - self._t_request,
             "sim_time": t,
-            "reward_type": "NONE",
-            "valid": True,
+            "reward_type": _REWARD_NAMES[done.reward_type] if done is not None else "NONE",
+            "valid": done.valid if done is not None else True,
             "throughput_per_hour": line.finished * 3600.0 / t if t > 0 else 0.0,
         }
         if not self.shared._stopped:

@@ -11,7 +11,12 @@ action (its previous decision), as in the study.
 requests) and ``loader_duration`` (time since that loader's previous request); ``duration`` is
 the time since the agent's previous decision, i.e. the transition's length. At the episode end
 (``truncated=True``, with ``episode_stats``) no loader requests: the id part of the observation
-is zero and only wait is allowed.
+is zero and only wait is allowed. Actions completed exactly at the end keep their rewards: the
+final transition carries their sum (requests at the end are not served, so there is no step of
+length 0 after it); actions still running are cut off and earn nothing.
+
+Actions are global ids: Python or numpy integers, or a 0-d or one-element integer array;
+anything else raises ValueError or TypeError.
 """
 
 from __future__ import annotations
@@ -101,7 +106,7 @@ class GlobalView(gym.Env):
         if self._loader < 0:
             raise RuntimeError("step() before reset() or after the episode ended")
         t_prev = line.time
-        line.apply(self._loader, int(action))
+        line.apply(self._loader, action)  # checks the id: no float, bool or negative index
         j = self._loader = line.next_request(self.end_time)
         t = line.time
         info: dict[str, Any] = {
@@ -110,11 +115,20 @@ class GlobalView(gym.Env):
             "loader": j,
             "throughput_per_hour": line.finished * 3600.0 / t if t > 0 else 0.0,
         }
-        if j < 0:  # episode end: the pending actions are unfinished and earn nothing yet
+        if j < 0:  # episode end: see the module docstring for the final reward
+            done = [
+                (k, c)
+                for k in range(line.n_loaders)
+                if (c := line.pending_completion(k)) is not None
+            ]
+            reward = sum(self.rewards.reward(k, c) for k, c in done)
             info.update(
-                reward_type="NONE", valid=True, loader_duration=0.0, episode_stats=line.stats()
+                reward_type="+".join(_REWARD_NAMES[c.reward_type] for _, c in done) or "NONE",
+                valid=all(c.valid for _, c in done),
+                loader_duration=0.0,
+                episode_stats=line.stats(),
             )
-            return self._observe(), 0.0, False, True, self._mask_info(info)
+            return self._observe(), float(reward), False, True, self._mask_info(info)
         c = line.completion[j]
         reward = self.rewards.reward(j, c)
         info.update(

@@ -11,7 +11,10 @@ Optional: this module needs the ``pettingzoo`` extra (``gantry_sb3.wrappers`` do
   it until the agent acts. ``infos[agent]`` holds ``duration`` (time between the agent's two
   requests), ``sim_time``, ``reward_type``, ``action_mask``, ``exploration_mask``, ``penalty``.
 * The episode ends for all agents together at the end time (``truncated``); the actions still
-  running earn nothing.
+  running earn nothing, the ones completed exactly at the end keep their rewards (requests at
+  the end time are not served).
+* Actions are local ids: Python or numpy integers, or a 0-d or one-element integer array;
+  anything else raises ValueError or TypeError.
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ from gymnasium import spaces
 from gantry_sb3.restrictions import ActionRules
 from gantry_sb3.rewards import RewardCalculator
 from gantry_sb3.sim.config import LineConfig
-from gantry_sb3.sim.line import Line
+from gantry_sb3.sim.line import Line, index_of
 
 from .config import EnvConfig
 from .observation import make_observation
@@ -113,21 +116,28 @@ class GantryAECEnv(AECEnv):
             return
         i = self._index[agent]
         line = self.line
+        actions = self._rules[i].actions
+        local = index_of(action, actions.n, "action")  # before anything changes
         self._cumulative_rewards[agent] = 0.0
         self.rewards = dict.fromkeys(self.agents, 0.0)
-        line.apply(i, self._rules[i].actions.to_global[int(action)])  # type: ignore[arg-type]
+        line.apply(i, actions.to_global[local])
         j = line.next_request(self.end_time)
         if j < 0:
-            # Episode end for everyone; the running actions are unfinished and earn nothing.
+            # Episode end for everyone; the running actions are unfinished and earn nothing,
+            # the ones completed exactly at the end keep their rewards.
             t = line.time
             stats = line.stats()
             for a, k in self._index.items():
                 self.truncations[a] = True
+                done = line.pending_completion(k)
+                if done is not None:
+                    self.rewards[a] = self.reward_calculator.reward(k, done)
                 self.infos[a] = self._request_info(
                     k,
                     {
                         "duration": t - self._t_request[k],
-                        "reward_type": "NONE",
+                        "reward_type": done.reward_type.name if done is not None else "NONE",
+                        "valid": done.valid if done is not None else True,
                         "episode_stats": stats,
                     },
                 )

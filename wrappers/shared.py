@@ -15,7 +15,9 @@ dictate, and a fixed seed gives the same transitions every run. With a single vi
 loaders co-players) no lock or condition is touched on the way.
 
 Episodes end together: the view whose advance reaches the end time marks the episode over and
-wakes the others; every pending ``step`` returns ``truncated=True``. Reset is a barrier: the
+wakes the others; every pending ``step`` returns ``truncated=True``. A request that falls
+exactly on the end time is not served: the episode ends on it, and that view's final transition
+keeps the reward of the action completed there. Reset is a barrier: the
 line is reset when every view has asked for it, then runs to the first request of a view loader
 (requests at t=0 are served left to right), and each view's ``reset`` returns at its own turn.
 
@@ -23,6 +25,11 @@ Stopping: :meth:`SharedLine.close` makes every waiting and later ``reset``/``ste
 promptly (``truncated=True``); :meth:`SharedLine.abort` makes them raise
 :class:`SharedLineAbortedError`. :meth:`SharedLine.release` hands a finished agent's loader to a
 co-player, so the remaining views go on. :func:`run_threads` wires this up for a trainer.
+
+Each view is driven by one thread. A view's thread that ends without ``close()`` (say, after an
+exception in the agent's code) would leave the others waiting forever for its turn or its
+reset: a waiting view notices within :data:`STRANDED_POLL_SECONDS`, aborts the line and raises
+a RuntimeError naming that view, so every thread stops with an error instead of hanging.
 """
 
 from __future__ import annotations
@@ -47,6 +54,8 @@ if TYPE_CHECKING:
     from .agent_view import AgentView
 
 T = TypeVar("T")
+
+STRANDED_POLL_SECONDS = 0.25  # how often a waiting view checks that the others can still act
 
 
 class SharedLineAbortedError(RuntimeError):
@@ -141,6 +150,7 @@ class SharedLine:
         self._generation = 0  # episodes started
         self._stopped = False  # closed or aborted
         self._error: BaseException | None = None
+        self._threads: dict[int, threading.Thread] = {}  # the thread that last drove each view
 
     # ------------------------------------------------------------------ setup
     def view(self, loader: int) -> AgentView:
@@ -245,6 +255,7 @@ class SharedLine:
             self._start_episode()
             return self._advance(loader)
         with self._cond:
+            self._threads[loader] = threading.current_thread()
             if not self._over:  # a reset mid-episode ends it for every view
                 self._end_episode()
             self._asked.add(loader)
@@ -254,7 +265,13 @@ class SharedLine:
                 while not self._stopped and (
                     self._generation == gen or (self._turn != loader and not self._over)
                 ):
-                    cond.wait()
+                    if not cond.wait(STRANDED_POLL_SECONDS):
+                        awaited = (
+                            set(self._views) - self._asked
+                            if self._generation == gen
+                            else {self._turn}
+                        )
+                        self._check_stranded(loader, awaited)
                 self._raise_if_aborted()
                 return not self._stopped and self._turn == loader and not self._over
             self._asked.clear()
@@ -268,8 +285,26 @@ class SharedLine:
             return False
         if self._over:
             raise RuntimeError("the episode is over: call reset()")
+        if self._multi:
+            self._threads[loader] = threading.current_thread()
         self.line.apply(loader, action)
         return self._advance(loader)
+
+    def _check_stranded(self, loader: int, awaited: set[int]) -> None:
+        """Abort and raise if a view that ``loader``'s view waits for can never act: its thread
+        ended without ``close()``, or it is this very thread (one thread driving two views)."""
+        me = threading.current_thread()
+        for j in sorted(awaited):
+            t = self._threads.get(j)
+            if t is None or j == loader or (t.is_alive() and t is not me):
+                continue
+            why = "is this same thread" if t is me else f"({t.name}) ended without close()"
+            exc = RuntimeError(
+                f"loader {loader}'s view would wait forever: the thread driving loader {j}'s "
+                f"view {why}"
+            )
+            self.abort(exc)
+            raise exc
 
     def _start_episode(self) -> None:
         self.line.reset(int(self._seeds.integers(2**63)))
@@ -319,7 +354,8 @@ class SharedLine:
             if loader < 0:
                 return False
             while self._turn != loader and not self._over and not self._stopped:
-                self._cond.wait()
+                if not self._cond.wait(STRANDED_POLL_SECONDS):
+                    self._check_stranded(loader, {self._turn})
             self._raise_if_aborted()
             return self._turn == loader and not self._over and not self._stopped
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any, Literal
 
@@ -13,9 +14,12 @@ from gantry_sb3.presets import ConfigError
 from gantry_sb3.sim.config import LineConfig
 from gantry_sb3.wrappers.config import EnvConfig
 
+# SB3 seeds numpy's legacy generator (0 .. 2**32-1) with the run's seed plus the agent's index.
+MAX_SEED = 2**31 - 1
+
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class AgentConfig(_Strict):
@@ -60,7 +64,7 @@ class TrainingConfig(_Strict):
         description="alternating mode: co-players act with the shared ε (greedy if false; an "
         "untrained greedy co-player may block the learner's loader for whole episodes)",
     )
-    seed: int = 0
+    seed: int = Field(default=0, ge=0, le=MAX_SEED)
     best_window: PositiveInt = 10
     best_tie_break_actions: bool = Field(
         default=False, description="among equal best moving averages, prefer fewer actions"
@@ -101,7 +105,24 @@ def load_run_config(
         ("training", TrainingConfig),
     ):
         sections[name] = validate_section(model, data, name, origin)
+        _require_finite(sections[name].model_dump(), name, origin)
     return RunConfig(**sections)
+
+
+def _require_finite(value: Any, loc: str, origin: str) -> None:
+    """No number of a run config may be inf or nan (an infinite episode never ends).
+
+    The line, agent and training sections refuse them already; this covers the env section's
+    models (episode length, penalty, reward values) as well.
+    """
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ConfigError(f"{origin}: {loc}: must be a finite number, got {value}")
+    if isinstance(value, dict):
+        for key, v in value.items():
+            _require_finite(v, f"{loc}.{key}", origin)
+    elif isinstance(value, (list, tuple)):
+        for k, v in enumerate(value):
+            _require_finite(v, f"{loc}.{k}", origin)
 
 
 def run_config_from_file(path: str | Path) -> RunConfig:

@@ -25,9 +25,15 @@ def _read_yaml(text: str, origin: str) -> dict[str, Any]:
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
-        raise ConfigError(f"{origin}: not valid YAML: {exc}") from exc
+        detail = " ".join(str(exc).split())  # PyYAML's message spans several lines
+        raise ConfigError(f"{origin}: not valid YAML: {detail}") from exc
     if data is None:
-        return {}
+        # An empty file is a mistake (a wrong or truncated file), not a wish for defaults: the
+        # bare defaults are not even the default preset, and would be used silently.
+        raise ConfigError(
+            f"{origin}: the file is empty; give its sections (line, env, agent, training), "
+            "or leave out --config for the default preset"
+        )
     if not isinstance(data, dict):
         raise ConfigError(
             f"{origin}: expected a mapping at the top level, got {type(data).__name__}"
@@ -47,9 +53,20 @@ def load_preset(name: str) -> dict[str, Any]:
 def load_config_file(path: str | Path) -> dict[str, Any]:
     """The raw mapping of a YAML config file."""
     p = Path(path)
+    if p.is_dir():
+        raise ConfigError(f"config file {p} is a directory, not a YAML file")
     if not p.is_file():
         raise ConfigError(f"config file {p} does not exist")
-    return _read_yaml(p.read_text(), str(p))
+    try:
+        text = p.read_bytes().decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(
+            f"config file {p} is not UTF-8 text (byte 0x{exc.object[exc.start]:02x} at offset "
+            f"{exc.start})"
+        ) from exc
+    except OSError as exc:
+        raise ConfigError(f"config file {p} cannot be read: {exc.strerror or exc}") from exc
+    return _read_yaml(text, str(p))
 
 
 def preset_description(name: str) -> str:

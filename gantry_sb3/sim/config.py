@@ -3,11 +3,18 @@
 Plain pydantic models, loadable from YAML. Validation errors name the offending field, so a
 typo in a config file reads as ``line.loaders.1.area: ...`` rather than a traceback deep in
 the simulator.
+
+Every number must be finite (an infinite travel time or arrival interval would stall the line
+forever). The durations of a loader's actions (load, unload, travel segments, a wait's timeout,
+``idle_time``) are at least :data:`MIN_ACTION_SECONDS`: a loader then decides at most a
+thousand times per simulated second, so every episode ends after a bounded number of decisions
+(a ``wait_timeout`` of 1e-9 s let FIFO take 2 million decisions to advance 0.002 s). Nothing
+on a gantry line happens in less than a millisecond.
 """
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import (
     BaseModel,
@@ -29,6 +36,9 @@ TRAVEL_INSIDE_STEP = 1.25
 TRAVEL_BETWEEN_STEPS = 1.75
 TRAVEL_BEFORE_OUT = 2.0
 
+MIN_ACTION_SECONDS = 1e-3
+ActionSeconds = Annotated[float, Field(ge=MIN_ACTION_SECONDS)]
+
 
 def station_letter(index: int) -> str:
     """0 -> 'A', 25 -> 'Z', 26 -> 'AA' (spreadsheet style, for long lines)."""
@@ -41,7 +51,7 @@ def station_letter(index: int) -> str:
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class FailureConfig(_Strict):
@@ -65,15 +75,15 @@ class LineConfig(_Strict):
 
     steps: PositiveInt = 3
     machines_per_step: PositiveInt | list[PositiveInt] = 2
-    travel_times: list[PositiveFloat] | None = Field(
+    travel_times: list[ActionSeconds] | None = Field(
         default=None,
         description="segment times between adjacent stations; default from the study's rule",
     )
     drive_overhead: NonNegativeFloat = Field(
         default=0.0, description="fixed start/stop time added to every drive (acceleration)"
     )
-    load_time: PositiveFloat = 2.5
-    unload_time: PositiveFloat = 2.5
+    load_time: ActionSeconds = 2.5
+    unload_time: ActionSeconds = 2.5
     processing_times: PositiveFloat | list[PositiveFloat] = 10.0
     processing_spread: NonNegativeFloat = Field(
         default=0.0, description="processing time is uniform in [t - spread, t + spread]"
@@ -89,12 +99,12 @@ class LineConfig(_Strict):
             LoaderConfig(area=("Station_C", CONVEYOR_OUT)),
         ]
     )
-    wait_timeout: PositiveFloat = 10.0
+    wait_timeout: ActionSeconds = 10.0
     wait_wakes_on: Literal["any", "area"] = Field(
         default="any",
         description="'any': every passive change ends a wait; 'area': only changes in the own work area",
     )
-    idle_time: PositiveFloat = Field(
+    idle_time: ActionSeconds = Field(
         default=1.0,
         description="duration of actions that would otherwise take no time "
         "(drive to the own station, a drive that cannot move at all)",

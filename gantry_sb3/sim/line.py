@@ -27,6 +27,11 @@ Waits:
 Requests at one instant:
   All events at time t are processed before any request at t is served; requests are then served
   left to right, each decision applied before the next request is issued.
+The horizon:
+  ``next_request(until)`` processes every event up to and including ``until`` but serves only
+  requests strictly before it: the episode ends on a request that falls exactly on ``until``
+  (no decision of length 0 after it). What such a loader's last action achieved is still
+  reported, by :meth:`Line.pending_completion`, so the final transition keeps its reward.
 
 No Gymnasium or SB3 here: the layers above read the state through the attributes documented on
 :class:`Line` and :meth:`Line.snapshot`.
@@ -119,6 +124,29 @@ class Completion:
     step: int  # work step (0-based) of a correct unload, else -1
     since_last_request: float  # seconds between this loader's previous request and this one
     valid: bool
+
+
+def index_of(value: object, size: int, what: str) -> int:
+    """``value`` as an index in ``0 .. size-1``, or ValueError/TypeError naming it.
+
+    Takes Python and numpy integers and 0-d or one-element integer arrays (what SB3 hands an
+    environment); a bool, a float or a negative number is refused, never rounded or wrapped.
+    """
+    if isinstance(value, (bool, np.bool_)):
+        raise TypeError(f"{what} must be an integer, got the bool {value!r}")
+    if isinstance(value, np.ndarray):
+        if value.dtype.kind not in "iu":
+            raise TypeError(f"{what} must be an integer, got an array of {value.dtype}: {value!r}")
+        if value.size != 1:
+            raise ValueError(f"{what} must be one integer, got an array of shape {value.shape}")
+        value = value.reshape(()).item()
+    elif isinstance(value, (int, np.integer)):
+        value = int(value)
+    else:
+        raise TypeError(f"{what} must be an integer, got {type(value).__name__} {value!r}")
+    if not 0 <= value < size:
+        raise ValueError(f"{what} {value} out of range 0..{size - 1}")
+    return value
 
 
 _FIRST = Completion(-1, Kind.IDLE, 0.0, False, RewardType.NONE, -1, 0.0, True)
@@ -410,8 +438,12 @@ class Line:
 
     # ------------------------------------------------------------------ the request loop
     def next_request(self, until: float = math.inf) -> int:
-        """Advance to the next request and return the requesting loader, or -1 at ``until``.
+        """Advance to the next request before ``until`` and return the requesting loader.
 
+        -1 at the horizon: the line then stands at ``until`` with every event up to ``until``
+        processed. A request that falls exactly on ``until`` is not served (see the module
+        docstring); :meth:`pending_completion` reports that loader's completed action, and a
+        later call with a larger ``until`` serves the request first.
         The returned loader must get its decision through :meth:`apply` before the next call.
         """
         heap = self._heap
@@ -420,6 +452,8 @@ class Line:
                 # Same-instant events first, so every request at t sees the whole state at t.
                 while heap and heap[0][0] <= self.time:
                     self._process(heapq.heappop(heap))
+                if self.time >= until:
+                    return -1
                 i = min(self._pending)
                 self._pending.remove(i)
                 ld = self._loaders[i]
@@ -439,16 +473,37 @@ class Line:
             self.time = ev[0]
             self._process(ev)
 
+    def pending_completion(self, i: int) -> Completion | None:
+        """Loader i's completed action whose request has not been served yet, else None.
+
+        At the horizon (:meth:`next_request` returned -1) these are the loaders whose requests
+        fell exactly on ``until``: the actions they completed there keep their rewards.
+        """
+        ld = self._loaders[index_of(i, self.n_loaders, "loader")]
+        if not ld.pending or ld.action < 0:
+            return None
+        return Completion(
+            ld.action, _KIND_OF[ld.kind], self.time - ld.t_start, ld.was_blocked,
+            _REWARD_OF[ld.rtype], ld.rstep, self.time - ld.last_request, ld.valid,
+        )  # fmt: skip
+
     def apply(self, i: int, action: int) -> None:
-        """Start ``action`` (a global id) for the requesting loader i."""
+        """Start ``action`` (a global id) for the requesting loader i.
+
+        Both must be integers (numpy integers too) in range; anything else raises ValueError
+        or TypeError naming the value, before the line changes.
+        """
+        n = self.n_stations
+        # Cheap checks first (the hot path); the slow path converts numpy integers or raises.
+        if type(i) is not int or not 0 <= i < self.n_loaders:
+            i = index_of(i, self.n_loaders, "loader")
+        if type(action) is not int or not 0 <= action < n + 3:
+            action = index_of(action, n + 3, "action")
         ld = self._loaders[i]
         if ld.kind != IDLE or ld.pending:
             raise RuntimeError(f"loader {i} has no open request")
-        if not 0 <= action < self.actions.n:
-            raise ValueError(f"action {action} out of range 0..{self.actions.n - 1}")
         now = self.time
         cfg = self.config
-        n = self.n_stations
         valid = self.is_valid(i, action)
         ld.action = action
         ld.t_start = now
@@ -484,7 +539,10 @@ class Line:
         self._loader_changed(i)
 
     def run(self, controller: Controller, until: float) -> LineStats:
-        """Run the episode to ``until`` seconds with one controller deciding for every loader."""
+        """Run the episode to ``until`` seconds with one controller deciding for every loader.
+
+        Requests at ``until`` itself are not served (the episode ends on them).
+        """
         controller.reset(self)
         while True:
             i = self.next_request(until)
