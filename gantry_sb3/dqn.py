@@ -42,10 +42,11 @@ from stable_baselines3 import DQN
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.torch_layers import FlattenExtractor
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, TensorDict
 from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecNormalize
-from stable_baselines3.dqn.policies import CnnPolicy, DQNPolicy
+from stable_baselines3.dqn.policies import CnnPolicy, DQNPolicy, QNetwork
 
 from gantry_sb3.fast_policy import NumpyQNetwork
 from gantry_sb3.wrappers.info_keys import ACTION_MASK, DURATION, EXPLORATION_MASK, PENALTY
@@ -231,25 +232,27 @@ class ActionRestrictions:
         """Set state ``i`` from an info dict; False (nothing changed) if it has no restriction keys."""
         allowed = info.get(ACTION_MASK)
         penalty = info.get(PENALTY)
-        if allowed is None and penalty is None:
-            return False
         if allowed is None:
+            if penalty is None:
+                return False
             allowed = np.asarray(penalty) == 0
-        self._set_allowed(i, allowed)
+        allowed = self._set_allowed(i, allowed)
         if penalty is None:
-            self.penalty[i] = self.penalty_value * ~self.allowed[i]
+            self.penalty[i] = self.penalty_value * ~allowed
         else:
             self.penalty[i] = penalty
         explore = info.get(EXPLORATION_MASK)
+        if explore is not None:
+            explore = np.asarray(explore)
         # A stricter exploration mask that leaves nothing falls back to the action mask
-        self.explore[i] = self.allowed[i] if explore is None or not np.any(explore) else explore
+        self.explore[i] = allowed if explore is None or not explore.any() else explore
         return True
 
     def set_allowed(self, i: int, allowed: np.ndarray) -> None:
         """Set state ``i`` from a bool mask alone."""
-        self._set_allowed(i, allowed)
-        self.penalty[i] = self.penalty_value * ~self.allowed[i]
-        self.explore[i] = self.allowed[i]
+        allowed = self._set_allowed(i, allowed)
+        self.penalty[i] = self.penalty_value * ~allowed
+        self.explore[i] = allowed
 
     def clear(self, i: int) -> None:
         """State ``i`` is unrestricted."""
@@ -257,11 +260,13 @@ class ActionRestrictions:
         self.allowed[i] = True
         self.explore[i] = True
 
-    def _set_allowed(self, i: int, allowed: np.ndarray) -> None:
-        self.allowed[i] = allowed
-        if not self.allowed[i].any():
+    def _set_allowed(self, i: int, allowed: np.ndarray) -> np.ndarray:
+        row = self.allowed[i]  # a view: writing it sets state i
+        row[:] = allowed
+        if not row.any():
             # The env should never do this; treating the state as unrestricted keeps argmax meaningful
-            self.allowed[i] = True
+            row[:] = True
+        return row
 
     def random_action(self, i: int, rng: np.random.Generator) -> int:
         """Uniform among the actions exploration may pick in state ``i``."""
@@ -281,6 +286,11 @@ def _default_policy_kwargs(policy_kwargs: dict[str, Any] | None) -> dict[str, An
     return kwargs
 
 
+def _mean(values: list[float]) -> float:
+    # np.mean costs ~4 µs; one gradient step per call is the common case
+    return values[0] if len(values) == 1 else float(np.mean(values))
+
+
 def _innermost(env: VecEnv) -> VecEnv:
     # VecEnvWrapper keeps its own (never updated) reset_infos; the real ones are innermost
     while isinstance(env, VecEnvWrapper):
@@ -288,15 +298,44 @@ def _innermost(env: VecEnv) -> VecEnv:
     return env
 
 
+# Modules whose forward does not depend on the training mode (unlike dropout or batch norm)
+_MODE_FREE_MODULES: frozenset[type[th.nn.Module]] = frozenset(
+    {
+        QNetwork,
+        FlattenExtractor,
+        th.nn.Flatten,
+        th.nn.Sequential,
+        th.nn.Linear,
+        th.nn.Identity,
+        th.nn.ReLU,
+        th.nn.Tanh,
+        th.nn.LeakyReLU,
+        th.nn.ELU,
+        th.nn.SiLU,
+        th.nn.GELU,
+        th.nn.Sigmoid,
+    }
+)
+
+
 class MaskedDQNPolicy(DQNPolicy):
     """
-    ``DQNPolicy`` (MLP by default) whose ``set_training_mode`` skips the module walk when the
-    mode does not change: ``collect_rollouts`` calls it once per rollout, i.e. once per decision at
-    the study's cadence, and the walk costs ~25 µs. Do not toggle sub-modules' modes directly.
+    ``DQNPolicy`` (MLP by default) whose ``set_training_mode`` skips the module walk (~25 µs):
+    ``collect_rollouts`` and ``train`` switch the mode at every rollout, i.e. at every decision
+    at the study's cadence. When no module of the Q-network behaves differently in training
+    mode (Linear layers and activations, as the study's MLP), only the policy's own flag
+    follows the mode; otherwise the walk runs when the mode changes. Do not toggle sub-modules'
+    modes directly.
     """
 
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self._mode_matters = any(type(m) not in _MODE_FREE_MODULES for m in self.q_net.modules())
+
     def set_training_mode(self, mode: bool) -> None:
-        if mode != self.training:
+        if not self._mode_matters:
+            self.training = mode
+        elif mode != self.training:
             super().set_training_mode(mode)
 
 
@@ -418,6 +457,7 @@ class MaskedDQN(DQN):
         self._durations: np.ndarray | None = None
         self._env_has_masks = False
         self._fast_q: NumpyQNetwork | None = None
+        self._policy_parameters: list[th.nn.Parameter] = []
 
         if _init_setup_model:
             self._setup_model()
@@ -500,6 +540,8 @@ class MaskedDQN(DQN):
         self.replay_buffer.rng = self._replay_rng
         use_fast = self.fast_inference and NumpyQNetwork.supports(self.q_net)
         self._fast_q = NumpyQNetwork(self.q_net) if use_fast else None
+        # For gradient clipping: walking the modules for them at each step costs ~25 µs
+        self._policy_parameters = list(self.policy.parameters())
 
     def _duration_gamma(self) -> float | None:
         return self.gamma if self.duration_discount else None
@@ -532,8 +574,9 @@ class MaskedDQN(DQN):
         self.replay_buffer.gamma = self._duration_gamma()
 
     def _excluded_save_params(self) -> list[str]:
-        # The numpy mirror only holds views of the policy's weights; it is rebuilt on load
-        return [*super()._excluded_save_params(), "_fast_q"]
+        # The numpy mirror and the parameter list only refer to the policy's weights; both are
+        # rebuilt on load
+        return [*super()._excluded_save_params(), "_fast_q", "_policy_parameters"]
 
     def _setup_learn(
         self,
@@ -589,21 +632,24 @@ class MaskedDQN(DQN):
         """ε-greedy on Q − P: random actions among the exploration mask, greedy among allowed ones."""
         n = obs.shape[0]
         if n == 1:
-            # One env, the per-decision case: scalar draws, no batch bookkeeping
+            # One env, the per-decision case: a scalar draw, no batch bookkeeping
             if eps > 0 and self._rng.random() < eps:
                 return np.array([restrictions.random_action(0, self._rng)])
-            scores = self._q_values(obs)[0] - restrictions.penalty[0]
-            return np.array([np.where(restrictions.allowed[0], scores, -np.inf).argmax()])
+            return self._greedy_actions(obs, restrictions)
         explore = self._rng.random(n) < eps if eps > 0 else np.zeros(n, dtype=bool)
         actions = np.empty(n, dtype=np.int64)
         if not explore.all():
-            scores = self._q_values(obs) - restrictions.penalty
-            # Q − P already ranks restricted actions last unless Q spreads exceed the penalty;
-            # the hard mask makes "never a disallowed action" hold regardless
-            actions[:] = np.where(restrictions.allowed, scores, -np.inf).argmax(axis=1)
+            actions[:] = self._greedy_actions(obs, restrictions)
         for i in np.flatnonzero(explore):
             actions[i] = restrictions.random_action(i, self._rng)
         return actions
+
+    def _greedy_actions(self, obs: np.ndarray, restrictions: ActionRestrictions) -> np.ndarray:
+        """argmax of Q − P over the allowed actions, one per observation."""
+        # Q − P already ranks restricted actions last unless Q spreads exceed the penalty;
+        # the hard mask makes "never a disallowed action" hold regardless
+        scores = self._q_values(obs) - restrictions.penalty
+        return np.where(restrictions.allowed, scores, -np.inf).argmax(axis=1)
 
     def _q_values(self, obs: np.ndarray) -> np.ndarray:
         """Q(s, ·; θ) for a batch of observations, as numpy."""
@@ -652,9 +698,9 @@ class MaskedDQN(DQN):
             reward_ = self._vec_normalize_env.get_original_reward()
         else:
             self._last_original_obs, new_obs_, reward_ = self._last_obs, new_obs, reward
-        done_envs = np.flatnonzero(dones)
+        done_envs = [i for i, done in enumerate(dones.tolist()) if done]
         next_obs = new_obs_
-        if done_envs.size:
+        if done_envs:
             # The VecEnv auto-reset put the new episode's first observation there
             next_obs = np.copy(new_obs_)
             for i in done_envs:
@@ -680,9 +726,9 @@ class MaskedDQN(DQN):
 
         # s' is the new current state, except where an episode ended: there it is the reset state
         self._restrictions, self._next_restrictions = following, current
-        if done_envs.size:
-            self._read_current_restrictions(done_envs.tolist())
-        self._n_done = int(done_envs.size)
+        if done_envs:
+            self._read_current_restrictions(done_envs)
+        self._n_done = len(done_envs)
 
     def _on_step(self) -> None:
         """Target sync, the study's cadence and ε schedule; called after each env step."""
@@ -761,19 +807,19 @@ class MaskedDQN(DQN):
             current_q_values = th.gather(q_values, dim=1, index=replay_data.actions.long())
             loss = th.nn.functional.smooth_l1_loss(current_q_values, target_q_values)
             losses.append(loss.item())
-            q_max.append(q_values.detach().max(dim=1).values.mean().item())
+            q_max.append(q_values.detach().amax(dim=1).mean().item())
 
             self.policy.optimizer.zero_grad()
             loss.backward()
-            th.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
+            th.nn.utils.clip_grad_norm_(self._policy_parameters, self.max_grad_norm)
             self.policy.optimizer.step()
 
         self._n_updates += gradient_steps
-        if self._fast_q is not None:
+        if self._fast_q is not None and not self._fast_q.views_parameters:
             self._fast_q.refresh()
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
-        self.logger.record("train/loss", np.mean(losses))
-        self.logger.record("train/q_max_mean", np.mean(q_max))
+        self.logger.record("train/loss", _mean(losses))
+        self.logger.record("train/q_max_mean", _mean(q_max))
 
     # -- acting ---------------------------------------------------------------------------------
 

@@ -13,6 +13,12 @@ from stable_baselines3.common.torch_layers import FlattenExtractor
 from stable_baselines3.dqn.policies import QNetwork
 from torch import nn
 
+# ReLU's threshold as a float32 scalar: np.maximum then converts nothing (~0.1 µs a layer)
+_ZERO = np.float32(0.0)
+
+# A Linear layer of the plan: weight (in, out), bias, output buffer, activation after it
+_Layer = tuple[np.ndarray, np.ndarray | None, np.ndarray, str | None]
+
 # Activations with an exact, allocation-free numpy counterpart (applied in place).
 _ACTIVATIONS: dict[type[nn.Module], str] = {
     nn.ReLU: "relu",
@@ -27,9 +33,10 @@ class NumpyQNetwork:
     ReLU/Tanh activations) in numpy.
 
     On CPU the weights are views of the torch parameters, so in-place optimizer steps are
-    seen without copying; ``refresh()`` re-binds (or, off-CPU, copies) them and must be called
-    after anything that may replace the parameter tensors. Output buffers are preallocated per
-    batch size: the returned array is only valid until the next call.
+    seen without copying (``views_parameters``); ``refresh()`` re-binds (or, off-CPU, copies)
+    them and must be called after anything that may replace the parameter tensors. Output
+    buffers are preallocated per batch size: the returned array is only valid until the next
+    call.
 
     :param q_net: the SB3 Q-network to mirror (see ``supports``)
     """
@@ -48,8 +55,10 @@ class NumpyQNetwork:
                 self._acts.append(None)
             else:
                 self._acts[-1] = _ACTIVATIONS[type(module)]
-        self._weights: list[tuple[np.ndarray, np.ndarray | None]] = []
-        self._buffers: dict[int, tuple[np.ndarray, list[np.ndarray]]] = {}
+        self.views_parameters = False
+        # Per batch size: the input buffer and, per layer, (weight, bias, output buffer,
+        # activation); built on first use, rebuilt after refresh()
+        self._plans: dict[int, tuple[np.ndarray, list[_Layer]]] = {}
         self.refresh()
 
     @staticmethod
@@ -73,21 +82,30 @@ class NumpyQNetwork:
 
     def refresh(self) -> None:
         """Re-bind the weights to the current torch parameters."""
-        self._weights = []
+        self._weights: list[tuple[np.ndarray, np.ndarray | None]] = []
         for layer in self._layers:
             # .T of a C-contiguous (out, in) array: BLAS reads it transposed, no copy
             weight = layer.weight.detach().cpu().numpy().T
             bias = None if layer.bias is None else layer.bias.detach().cpu().numpy()
             self._weights.append((weight, bias))
+        # .cpu().numpy() of a CPU tensor shares its memory; of any other, it is a copy
+        self.views_parameters = all(
+            p.device.type == "cpu" for layer in self._layers for p in layer.parameters()
+        )
+        self._plans.clear()
 
-    def _buffers_for(self, n: int) -> tuple[np.ndarray, list[np.ndarray]]:
-        if n not in self._buffers:
-            n_in = self._layers[0].in_features
-            self._buffers[n] = (
-                np.empty((n, n_in), dtype=np.float32),
-                [np.empty((n, layer.out_features), dtype=np.float32) for layer in self._layers],
-            )
-        return self._buffers[n]
+    def _plan(self, n: int) -> tuple[np.ndarray, list[_Layer]]:
+        plan = self._plans.get(n)
+        if plan is None:
+            x = np.empty((n, self._layers[0].in_features), dtype=np.float32)
+            layers = [
+                (weight, bias, np.empty((n, layer.out_features), dtype=np.float32), act)
+                for (weight, bias), layer, act in zip(
+                    self._weights, self._layers, self._acts, strict=True
+                )
+            ]
+            plan = self._plans[n] = (x, layers)
+        return plan
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         """
@@ -95,16 +113,16 @@ class NumpyQNetwork:
         :return: Q-values, shape (n, n_actions); a reused buffer, valid until the next call
         """
         n = obs.shape[0]
-        x, outs = self._buffers_for(n)
+        x, layers = self._plan(n)
         # Copy-cast into float32 like SB3's preprocess_obs (obs.float()), without allocating
         np.copyto(x, obs.reshape(n, -1), casting="unsafe")
         h = x
-        for (weight, bias), act, out in zip(self._weights, self._acts, outs, strict=True):
+        for weight, bias, out, act in layers:
             np.dot(h, weight, out=out)
             if bias is not None:
                 out += bias
             if act == "relu":
-                np.maximum(out, 0.0, out=out)
+                np.maximum(out, _ZERO, out=out)
             elif act == "tanh":
                 np.tanh(out, out=out)
             h = out
