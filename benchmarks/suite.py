@@ -34,7 +34,7 @@ from typing import Any
 import yaml
 
 from gantry_sb3.config import load_raw
-from gantry_sb3.learning.rundir import read_metrics
+from gantry_sb3.learning.rundir import RunDirectory, read_metrics
 from gantry_sb3.sweep import episodes_to_fraction
 
 
@@ -196,7 +196,7 @@ def run_entry(e: Entry, args: argparse.Namespace, seed: int) -> dict[str, Any]:
             result["error"] = f"evaluate {which} failed: {ev.stderr.strip()}"
             return result
         result[which] = json.loads(ev.stdout)
-    state = json.loads((root / "state.json").read_text())
+    state = RunDirectory(root).read_state()
     result["episodes"] = state["episode"]
     result["best_episode"] = state.get("best_episode")
     result["to95"] = episodes_to_95(root / "metrics.csv")

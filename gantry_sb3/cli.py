@@ -305,11 +305,27 @@ def train(
 
     try:
         if resume is not None:
-            if preset or config or agents or sarl or algo or mode:
-                fail("--resume takes the run's own config; drop the other options")
+            given = {
+                "--agents": agents is not None, "--preset": preset is not None,
+                "--config": config is not None, "--mode": mode is not None,
+                "--budget": budget is not None, "--episode-minutes": episode_minutes is not None,
+                "--seed": seed is not None, "--run-dir": run_dir is not None, "--sarl": sarl,
+                "--algo": algo is not None, "--save-replay": save_replay, "--overwrite": overwrite,
+            }  # fmt: skip
+            if any(given.values()):
+                dropped = " ".join(k for k, v in given.items() if v)
+                fail(
+                    f"--resume takes the run's own config (only --episodes may change); drop {dropped}"
+                )
             run = RunDirectory(resume)
+            if not resume.is_dir():
+                fail(f"{resume} is {'a file, not a directory' if resume.exists() else 'missing'}")
+            if not run.config_path.is_file():
+                fail(f"{resume} is not a run directory (no config.yaml)")
             cfg = run_config_from_file(run.config_path)
-            state = run.read_state()
+            # Checked whole here, before anything is written; the trainer checks it again.
+            checkpoint = run.verify_checkpoint(1 if cfg.training.sarl else len(cfg.line.loaders))
+            state = checkpoint.state if checkpoint is not None else {}
             if episodes is not None:
                 cfg = cfg.model_copy(
                     update={"training": cfg.training.model_copy(update={"episodes": episodes})}
@@ -321,6 +337,8 @@ def train(
                 fail(
                     f"{resume} is complete ({state['episode']} episodes); raise --episodes to go on"
                 )
+            if state and episodes is not None and episodes < state["episode"]:
+                fail(f"--episodes {episodes} is below the checkpoint's episode {state['episode']}")
         else:
             if agents is not None and preset is None and config is None:
                 if agents not in AGENT_PRESETS:
@@ -360,57 +378,137 @@ def train(
                 kind = "sarl" if cfg.training.sarl else cfg.training.mode
                 run_dir = Path("runs") / f"{name}-{kind}-s{cfg.training.seed}"
             run = RunDirectory(run_dir)
-            run.create(overwrite=overwrite)
+            run.create(overwrite=overwrite, config_text=cfg.to_yaml())
     except ConfigError as exc:
         fail(str(exc))
     _train(cfg, run, resume=resume is not None, progress=progress)
 
 
 def _train(cfg: RunConfig, run: RunDirectory, resume: bool, progress: bool) -> None:
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+    """Run the trainer; Ctrl-C and SIGTERM checkpoint and exit 130 and 143 with one line."""
+    import signal
+    import threading
+    from collections.abc import Callable
 
-    from gantry_sb3.learning.trainer import Trainer, TrainingError, TrainingInterrupted
+    received: list[int] = []
+    stop_trainer: list[Callable[[], None]] = []
 
-    t = cfg.training
-    what = "single agent (global view)" if t.sarl else f"{len(cfg.line.loaders)} agents, {t.mode}"
-    typer.echo(
-        f"training {what}, {cfg.agent.algo}, {t.episodes} episodes of "
-        f"{cfg.env.episode_minutes:g} min -> {run.root}"
-    )
-    bar = Progress(
-        TextColumn("episode"),
-        MofNCompleteColumn(),
-        BarColumn(),
-        TextColumn("{task.fields[info]}"),
-        TimeElapsedColumn(),
-        disable=not progress,
-    )
-    task = bar.add_task("train", total=t.episodes, info="")
+    def on_signal(signum: int, frame: object) -> None:
+        received.append(signum)
+        if len(received) > 1:
+            # A second signal stops at once; a checkpoint being written is dropped whole.
+            raise KeyboardInterrupt
+        for stop in stop_trainer:
+            stop()  # every agent stops at its next decision, then the run is checkpointed
 
-    def on_episode(e: int, row: dict[str, object]) -> None:
-        bar.update(
-            task, completed=e, info=f"{row['throughput_per_hour']:.0f}/h  ε {row['epsilon']:.3f}"
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            # A job started with `&` inherits SIGINT ignored: it stays so.
+            if signal.getsignal(sig) is not signal.SIG_IGN:
+                previous[sig] = signal.signal(sig, on_signal)
+    try:
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
         )
 
-    trainer = Trainer(cfg, run, resume=resume, on_episode=on_episode)
-    try:
-        with bar:
-            bar.update(task, completed=trainer.start_episode)
-            rec = trainer.run()
-    except TrainingInterrupted as exc:
-        typer.echo(f"interrupted: {exc}", err=True)
-        raise typer.Exit(130) from None
-    except TrainingError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(1) from None
-    best = (
-        f"best moving average {rec.best_score:.1f}/h at episode {rec.best_episode}"
-        if rec.best_episode > 0
-        else "no best (too few episodes)"
-    )
-    typer.echo(
-        f"done: {rec.episode} episodes in {rec.wall_seconds:.0f} s; {best}; models in {run.root}"
-    )
+        from gantry_sb3.learning.rundir import describe_os_error
+        from gantry_sb3.learning.trainer import (
+            Trainer,
+            TrainingError,
+            TrainingInterrupted,
+            TrainingIOError,
+        )
+
+        def exit_code() -> int:
+            return 128 + int(received[0]) if received else 130  # as shells report a signal
+
+        def resume_hint() -> str:
+            episode = run.checkpoint_episode()
+            if episode is None:
+                return (
+                    f"no checkpoint was written yet: `gantry-sb3 train --resume {run.root}` "
+                    "starts it from episode 0"
+                )
+            return (
+                f"the last complete checkpoint (episode {episode}) is intact; resume with "
+                f"`gantry-sb3 train --resume {run.root}`"
+            )
+
+        t = cfg.training
+        what = (
+            "single agent (global view)" if t.sarl else f"{len(cfg.line.loaders)} agents, {t.mode}"
+        )
+        bar = Progress(
+            TextColumn("episode"),
+            MofNCompleteColumn(),
+            BarColumn(),
+            TextColumn("{task.fields[info]}"),
+            TimeElapsedColumn(),
+            disable=not progress,
+        )
+        task = bar.add_task("train", total=t.episodes, info="")
+
+        def on_episode(e: int, row: dict[str, object]) -> None:
+            bar.update(
+                task,
+                completed=e,
+                info=f"{row['throughput_per_hour']:.0f}/h  ε {row['epsilon']:.3f}",
+            )
+
+        try:
+            trainer = Trainer(cfg, run, resume=resume, on_episode=on_episode)
+        except ConfigError as exc:
+            fail(str(exc))
+        stop_trainer.append(trainer.request_stop)
+        if received:
+            trainer.request_stop()
+        if resume:
+            typer.echo(
+                f"resuming {run.root} from episode {trainer.start_episode}"
+                if trainer.checkpoint is not None
+                else f"{run.root} has no checkpoint yet: training starts from episode 0"
+            )
+        typer.echo(
+            f"training {what}, {cfg.agent.algo}, {t.episodes} episodes of "
+            f"{cfg.env.episode_minutes:g} min -> {run.root}"
+        )
+        try:
+            with bar:
+                bar.update(task, completed=trainer.start_episode)
+                rec = trainer.run()
+        except TrainingInterrupted as exc:
+            how = "terminated (SIGTERM)" if received[:1] == [signal.SIGTERM] else "interrupted"
+            typer.echo(f"{how}: {exc}", err=True)
+            raise typer.Exit(exit_code()) from None
+        except KeyboardInterrupt:
+            typer.echo(f"interrupted again while stopping; {resume_hint()}", err=True)
+            raise typer.Exit(exit_code()) from None
+        except TrainingIOError as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(1) from None
+        except TrainingError as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(1) from None
+        except ConfigError as exc:  # a checkpoint's model that SB3 cannot load
+            fail(str(exc))
+        except OSError as exc:
+            fail(f"cannot write {describe_os_error(exc)}; {resume_hint()}", code=1)
+        best = (
+            f"best moving average {rec.best_score:.1f}/h at episode {rec.best_episode}"
+            if rec.best_episode > 0
+            else "no best (too few episodes)"
+        )
+        typer.echo(
+            f"done: {rec.episode} episodes in {rec.wall_seconds:.0f} s; {best}; models in {run.root}"
+        )
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 class Which(str, Enum):

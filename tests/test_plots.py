@@ -150,8 +150,9 @@ def test_missing_models_still_give_the_training_curve(
 ) -> None:
     run = tmp_path / "copy"
     run.mkdir()
-    for name in ("config.yaml", "metrics.csv", "state.json"):
-        shutil.copy(runs["threaded"] / name, run)
+    for name in ("config.yaml", "metrics.csv", "checkpoint/state.json"):
+        (run / name).parent.mkdir(exist_ok=True)
+        shutil.copy(runs["threaded"] / name, run / name)
     code, out, err = invoke(run)
     assert code == 0
     assert err.strip().splitlines() == [

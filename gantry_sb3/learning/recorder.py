@@ -3,10 +3,15 @@
 Each agent's :class:`AgentEpisodeCallback` reports its own side of an episode (loss, actions);
 when every learning agent has reported episode e, :class:`EpisodeRecorder` writes the metrics row,
 the line's TensorBoard curves, the progress bar, "best" models and checkpoints.
+
+An OSError while writing (a full disk) does not escape into the agents' learning loops: the
+recorder keeps it in ``io_error`` and asks every agent to stop, so the trainer can end the run
+with one line and the last complete checkpoint intact.
 """
 
 from __future__ import annotations
 
+import shutil
 import threading
 import time
 from collections import deque
@@ -18,7 +23,12 @@ import numpy as np
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 
-from gantry_sb3.learning.rundir import MetricsWriter, RunDirectory, save_model_atomic
+from gantry_sb3.learning.rundir import (
+    Checkpoint,
+    MetricsWriter,
+    RunDirectory,
+    save_models_atomic,
+)
 from gantry_sb3.sim import LineStats
 
 
@@ -60,17 +70,26 @@ class EpisodeRecorder:
         self.epsilon = epsilon
         self.on_episode = on_episode
         best = best_state or {}
-        self.best_score = float(best.get("best_score", -np.inf))
-        self.best_actions = float(best.get("best_actions", np.inf))
+        # None: not reached yet (a checkpoint before the first moving average)
+        score, actions = best.get("best_score"), best.get("best_actions")
+        self.best_score = float(score) if score is not None else -np.inf
+        self.best_actions = float(actions) if actions is not None else np.inf
         self.best_episode = int(best.get("best_episode", -1))
-        self.recent: deque[tuple[float, float]] = deque(best.get("recent", []), maxlen=best_window)
+        self.recent: deque[tuple[float, float]] = deque(
+            (tuple(r) for r in best.get("recent") or []), maxlen=best_window
+        )
         self.stop_requested = False
+        # (what was being written, the error): set instead of raising, see the module docstring
+        self.io_error: tuple[str, OSError] | None = None
         self._expected: set[int] = set(range(len(self.models)))
         self._pending: dict[int, _Pending] = {}
         self._lock = threading.Lock()
         self._start = time.perf_counter()
-        self._wall_offset = float(best.get("wall_seconds", 0.0))
-        self.metrics = MetricsWriter(run.metrics_path, n_loaders, resume_episode=start_episode)
+        self._wall_offset = float(best.get("wall_seconds", 0.0) or 0.0)
+        self._writing = ""
+        self.metrics = MetricsWriter(
+            run.metrics_path, n_loaders, keep_episodes=start_episode if start_episode else None
+        )
         self._tb = None
         if tensorboard:
             from torch.utils.tensorboard import SummaryWriter
@@ -92,6 +111,8 @@ class EpisodeRecorder:
     def report(self, agent: int, episode: int, stats: LineStats | None, loss: float) -> None:
         """Agent ``agent`` saw the end of its ``episode``-th episode (0-based, of this run)."""
         with self._lock:
+            if self.io_error is not None:
+                return
             p = self._pending.setdefault(episode, _Pending())
             if stats is not None and p.stats is None:
                 p.stats = stats
@@ -101,7 +122,12 @@ class EpisodeRecorder:
                 if q.stats is None or not self._expected <= set(q.losses):
                     break
                 del self._pending[self.episode]
-                self._record(q)
+                try:
+                    self._record(q)
+                except OSError as exc:
+                    self.io_error = (self._writing, exc)
+                    self.stop_requested = True
+                    break
 
     def _record(self, p: _Pending) -> None:
         assert p.stats is not None
@@ -125,7 +151,9 @@ class EpisodeRecorder:
             row[f"invalid_{i}"] = st.invalid[i]
             loss = p.losses.get(i, float("nan"))
             row[f"loss_{i}"] = "" if np.isnan(loss) else round(loss, 6)
+        self._writing = str(self.run.metrics_path)
         self.metrics.write(row)
+        self.episode = e  # the row is written: episode e is recorded
         if self._tb is not None:
             tb = self._tb
             tb.add_scalar("line/throughput_per_hour", st.throughput_per_hour, e)
@@ -137,7 +165,6 @@ class EpisodeRecorder:
                 )
                 tb.add_scalar(f"line/blocked_seconds/loader_{i}", st.blocked_time[i], e)
             tb.flush()
-        self.episode = e
         self.recent.append((st.throughput_per_hour, actions_total))
         self._maybe_save_best(e)
         if e % self.checkpoint_every == 0 and not self.done:
@@ -156,9 +183,12 @@ class EpisodeRecorder:
             self.tie_break_actions and score == self.best_score and actions < self.best_actions
         )
         if better:
+            self._writing = "the best models"
+            save_models_atomic(
+                [(model, self.run.model_path(i, "best")) for i, model in enumerate(self.models)]
+            )
+            # Only once every agent's best.zip is in place: the state names their episode.
             self.best_score, self.best_actions, self.best_episode = score, actions, e
-            for i, model in enumerate(self.models):
-                save_model_atomic(model, self.run.model_path(i, "best"))
 
     def state(self) -> dict[str, Any]:
         return {
@@ -173,14 +203,8 @@ class EpisodeRecorder:
         }
 
     def checkpoint(self, extra: dict[str, Any] | None = None) -> None:
-        """Models (and replay buffers), then state.json last: a checkpoint is complete or absent."""
-        for i, model in enumerate(self.models):
-            save_model_atomic(model, self.run.model_path(i, "checkpoint"))
-            if self.save_replay and hasattr(model, "save_replay_buffer"):
-                path = self.run.replay_path(i)
-                tmp = path.with_name(f".{path.stem}.tmp.pkl")
-                model.save_replay_buffer(tmp)
-                tmp.replace(path)
+        """Every model (and replay buffer), a copy of the best models, and state.json, written
+        as one unit (see :meth:`RunDirectory.write_checkpoint`)."""
         state = self.state()
         state["save_replay"] = self.save_replay
         state.update(extra or {})
@@ -188,19 +212,32 @@ class EpisodeRecorder:
             k: (None if isinstance(v, float) and not np.isfinite(v) else v)
             for k, v in state.items()
         }
-        self.run.write_state(state)
+
+        def write_files(cp: Checkpoint) -> None:
+            for i, model in enumerate(self.models):
+                model.save(cp.model_path(i))
+                if self.save_replay and hasattr(model, "save_replay_buffer"):
+                    model.save_replay_buffer(cp.replay_path(i))
+                best, copy = self.run.model_path(i, "best"), cp.best_path(i)
+                if self.best_episode > 0 and best.is_file() and copy is not None:
+                    shutil.copyfile(best, copy)
+
+        self._writing = f"a checkpoint in {self.run.root}"
+        self.run.write_checkpoint(state, write_files)
 
     def save_final(self) -> None:
-        for i, model in enumerate(self.models):
-            save_model_atomic(model, self.run.model_path(i, "final"))
+        saves = [(m, self.run.model_path(i, "final")) for i, m in enumerate(self.models)]
         if self.best_episode < 0:  # too few episodes for a moving average: best = final
-            for i, model in enumerate(self.models):
-                save_model_atomic(model, self.run.model_path(i, "best"))
+            saves += [(m, self.run.model_path(i, "best")) for i, m in enumerate(self.models)]
+        self._writing = "the final models"
+        save_models_atomic(saves)
 
     def close(self) -> None:
-        self.metrics.close()
-        if self._tb is not None:
-            self._tb.close()
+        try:
+            self.metrics.close()
+        finally:
+            if self._tb is not None:
+                self._tb.close()
 
 
 class AgentEpisodeCallback(BaseCallback):

@@ -9,12 +9,15 @@ alternating
     One thread. Each agent has its own line on which the other loaders are played by the other
     agents' current models; the agents take turns learning K episodes each.
 
-Both write the same run directory (see :mod:`gantry_sb3.learning.rundir`).
+Both write the same run directory (see :mod:`gantry_sb3.learning.rundir`). A new run writes a
+checkpoint at episode 0, before its first step, so a run killed at any moment can be resumed.
 """
 
 from __future__ import annotations
 
 import contextlib
+import filecmp
+import shutil
 import threading
 import traceback
 from collections.abc import Callable
@@ -28,8 +31,14 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 from gantry_sb3.learning.config import RunConfig
 from gantry_sb3.learning.models import build_model, load_model
 from gantry_sb3.learning.recorder import AgentEpisodeCallback, EpisodeRecorder
-from gantry_sb3.learning.rundir import RunDirectory, atomic_write_text
+from gantry_sb3.learning.rundir import (
+    Checkpoint,
+    RunDirectory,
+    atomic_write,
+    atomic_write_text,
+)
 from gantry_sb3.learning.vec_env import ViewVecEnv
+from gantry_sb3.presets import ConfigError
 from gantry_sb3.wrappers import AgentView, GlobalView, ModelCoPlayer, SharedLine
 
 # learn() runs until the episode budget stops it through the callback.
@@ -40,8 +49,12 @@ class TrainingError(RuntimeError):
     """An agent's thread failed; the message carries its traceback."""
 
 
+class TrainingIOError(TrainingError):
+    """Writing the run failed (a full disk): one line, naming the last complete checkpoint."""
+
+
 class TrainingInterrupted(KeyboardInterrupt):
-    """Ctrl-C: the run was checkpointed and can be resumed."""
+    """Ctrl-C (or a stop request): the run was checkpointed and can be resumed."""
 
 
 def _vec(env: Any) -> DummyVecEnv:
@@ -66,19 +79,26 @@ class Trainer:
         self.on_episode = on_episode
         self.fault = fault  # test hook: called as fault(agent, step) in the agents' callbacks
         self._stop = threading.Event()
-        self.state: dict[str, Any] = run.read_state() if resume else {}
+        n_agents = 1 if cfg.training.sarl else len(cfg.line.loaders)
+        # Checked whole before anything is written; None: the run stopped before its first
+        # checkpoint and recorded no episode, so it starts again from episode 0.
+        self.checkpoint: Checkpoint | None = run.verify_checkpoint(n_agents) if resume else None
+        self.resume = self.checkpoint is not None
+        self.state: dict[str, Any] = dict(self.checkpoint.state) if self.checkpoint else {}
         self.start_episode = int(self.state.get("episode", 0))
-        # Also on resume: the budget may have been raised (--episodes), and config.yaml says so.
-        atomic_write_text(run.config_path, cfg.to_yaml())
 
     # ---- building ---------------------------------------------------------------------------
     def _model(self, i: int, env: DummyVecEnv, **kw: Any) -> BaseAlgorithm:
         cfg = self.cfg
-        if self.resume:
-            model = load_model(cfg.agent.algo, self.run_dir.model_path(i, "checkpoint"), env=env)
-            replay = self.run_dir.replay_path(i)
-            if replay.is_file() and hasattr(model, "load_replay_buffer"):
-                model.load_replay_buffer(replay)
+        if self.checkpoint is not None:
+            path = self.checkpoint.model_path(i)
+            try:
+                model = load_model(cfg.agent.algo, path, env=env)
+                path = self.checkpoint.replay_path(i)
+                if path.is_file() and hasattr(model, "load_replay_buffer"):
+                    model.load_replay_buffer(path)
+            except Exception as exc:  # SB3 and pickle raise many kinds; the file is to blame
+                raise ConfigError(f"{path} cannot be loaded: {exc!r}") from None
             return model
         return build_model(
             cfg.agent,
@@ -109,9 +129,28 @@ class Trainer:
     def _epsilon(self, models: list[BaseAlgorithm]) -> Callable[[], float]:
         return lambda: float(getattr(models[0], "exploration_rate", float("nan")))
 
+    def _restore_best(self, n_models: int) -> None:
+        """Put back the best models taken with the checkpoint: a best.zip saved after it comes
+        from episodes that are trained again, or may be half written by a kill."""
+        cp = self.checkpoint
+        if cp is None or cp.legacy:
+            return
+        for i in range(n_models):
+            best, copy = self.run_dir.model_path(i, "best"), cp.best_path(i)
+            if copy is not None and copy.is_file():
+                if not (best.is_file() and filecmp.cmp(copy, best, shallow=False)):
+                    atomic_write(best, lambda tmp, c=copy: shutil.copyfile(c, tmp))
+            elif int(self.state.get("best_episode", -1)) < 0 and self.state.get("interrupted"):
+                best.unlink(missing_ok=True)
+
     def _recorder(self, models: list[BaseAlgorithm], n_loaders: int) -> EpisodeRecorder:
+        """The recorder, once the models are built: writes config.yaml, and a new run's
+        checkpoint at episode 0."""
+        # Also on resume: the budget may have been raised (--episodes), and config.yaml says so.
+        atomic_write_text(self.run_dir.config_path, self.cfg.to_yaml())
+        self._restore_best(len(models))
         t = self.cfg.training
-        return EpisodeRecorder(
+        recorder = EpisodeRecorder(
             self.run_dir,
             models,
             n_loaders,
@@ -125,6 +164,13 @@ class Trainer:
             epsilon=self._epsilon(models),
             on_episode=self.on_episode,
         )
+        if self.checkpoint is None:
+            try:
+                recorder.checkpoint({"interrupted": True})
+            except BaseException:
+                recorder.close()
+                raise
+        return recorder
 
     def _callback(
         self, i: int, recorder: EpisodeRecorder, names: list[str]
@@ -162,21 +208,50 @@ class Trainer:
         )
 
     def _finish(
-        self, recorder: EpisodeRecorder, extra: dict[str, Any] | None = None
+        self,
+        recorder: EpisodeRecorder,
+        extra: dict[str, Any] | None = None,
+        error: tuple[str, OSError] | None = None,
     ) -> EpisodeRecorder:
         """Checkpoint; then save the final models, or raise TrainingInterrupted if the budget
-        is not spent (Ctrl-C, or a stop request)."""
-        if not recorder.done:
-            recorder.checkpoint({"interrupted": True, **(extra or {})})
+        is not spent (Ctrl-C, or a stop request), or TrainingIOError after a failed write."""
+        error = error or recorder.io_error
+        try:
+            if error is not None or not recorder.done:
+                # After a failed write this may fail too; the previous checkpoint stays whole.
+                recorder.checkpoint({"interrupted": True, **(extra or {})})
+            else:
+                # Final models first: a checkpoint that says "complete" implies they exist.
+                recorder.save_final()
+                recorder.checkpoint({"interrupted": False, **(extra or {})})
+        except OSError as exc:
+            error = error or (recorder._writing, exc)
+        try:
             recorder.close()
+        except OSError as exc:
+            error = error or (str(self.run_dir.metrics_path), exc)
+        if error is not None:
+            raise TrainingIOError(self._io_message(*error)) from error[1]
+        if not recorder.done:
             raise TrainingInterrupted(
                 f"stopped after episode {recorder.episode}; resume with "
                 f"`gantry-sb3 train --resume {self.run_dir.root}`"
             )
-        recorder.checkpoint({"interrupted": False})
-        recorder.save_final()
-        recorder.close()
         return recorder
+
+    def _io_message(self, writing: str, exc: OSError) -> str:
+        reason = exc.strerror or str(exc) or type(exc).__name__
+        where = f" ({exc.filename})" if exc.filename and str(exc.filename) not in writing else ""
+        episode = self.run_dir.checkpoint_episode()
+        root = self.run_dir.root
+        if episode is None:
+            after = f"{root} holds no checkpoint; start it again with --overwrite"
+        else:
+            after = (
+                f"the last complete checkpoint (episode {episode}) is intact; "
+                f"resume with `gantry-sb3 train --resume {root}`"
+            )
+        return f"cannot write {writing or root}: {reason}{where}; {after}"
 
     def _run_single_agent(self) -> EpisodeRecorder:
         """The single-agent reference: one model over the global view, γ per step as in the study."""
@@ -186,9 +261,13 @@ class Trainer:
         model = self._model(0, env, duration_discount=False)
         recorder = self._recorder([model], view.n_loaders)
         cb = self._callback(0, recorder, view.action_names)
-        with contextlib.suppress(KeyboardInterrupt):  # Ctrl-C: _finish checkpoints
-            self._learn(model, cb, fresh=not self.resume)
-        return self._finish(recorder)
+        error = None
+        try:
+            with contextlib.suppress(KeyboardInterrupt):  # Ctrl-C: _finish checkpoints
+                self._learn(model, cb, fresh=not self.resume)
+        except OSError as exc:  # written outside the recorder (SB3's TensorBoard log)
+            error = (str(self.run_dir.tensorboard), exc)
+        return self._finish(recorder, error=error)
 
     def _run_threaded(self) -> EpisodeRecorder:
         cfg = self.cfg
@@ -218,7 +297,7 @@ class Trainer:
                     errors.append((i, exc, traceback.format_exc()))
                     shared.abort(exc)
             finally:
-                if self._stop.is_set() or recorder.done:
+                if self._stop.is_set() or recorder.stop_requested:
                     shared.close()
 
         threads = [
@@ -236,6 +315,10 @@ class Trainer:
             shared.close()
             for th in threads:
                 th.join()
+        if errors and isinstance(
+            errors[0][1], OSError
+        ):  # SB3's TensorBoard log, outside the recorder
+            return self._finish(recorder, error=(str(self.run_dir.tensorboard), errors[0][1]))
         if errors:
             i, exc, tb = errors[0]
             recorder.close()
@@ -262,8 +345,9 @@ class Trainer:
         recorder = self._recorder(models, n)
         callbacks = [self._callback(i, recorder, views[i].action_names) for i in range(n)]
         turn = int(self.state.get("turn", 0))
+        error = None
         try:
-            while not recorder.done and not self._stop.is_set():
+            while not recorder.stop_requested and not self._stop.is_set():
                 i = turn % n
                 recorder.expect({i})
                 end = min(recorder.episode + t.alternate_episodes, t.episodes)
@@ -276,4 +360,6 @@ class Trainer:
                     turn += 1
         except KeyboardInterrupt:
             self.request_stop()
-        return self._finish(recorder, {"turn": turn})
+        except OSError as exc:  # written outside the recorder (SB3's TensorBoard log)
+            error = (str(self.run_dir.tensorboard), exc)
+        return self._finish(recorder, {"turn": turn}, error=error)
