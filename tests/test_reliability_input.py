@@ -181,6 +181,7 @@ def test_negative_seeds_are_refused(tmp_path: Path, run_root: Path) -> None:
     one_line_error(invoke("simulate", "--seed", "-1", "--hours", "0.1"), "--seed", "-1")
     before = sorted(p.name for p in run_root.iterdir())
     one_line_error(invoke("evaluate", str(run_root), "--seed", "-3", "--episodes", "1"), "--seed")
+    one_line_error(invoke("evaluate", str(run_root), "--hours", "inf", timeout=60), "--hours")
     assert sorted(p.name for p in run_root.iterdir()) == before
     run_dir = tmp_path / "neg"
     one_line_error(
@@ -318,6 +319,36 @@ def test_second_reset_and_a_dead_thread_do_not_hang_the_other_view() -> None:
     assert isinstance(errors[1], RuntimeError) and "reset" in str(errors[1])
     assert isinstance(errors[0], RuntimeError) and "wait forever" in str(errors[0])
     assert "loader 1's view" in str(errors[0]) and "without close()" in str(errors[0])
+
+
+def test_other_view_raises_when_the_resetting_thread_ends() -> None:
+    """View 0 resets twice and its thread ends without close(); view 1 plays on, resetting
+    after every episode end. Before: view 1 blocked forever waiting for view 0."""
+    shared = SharedLine(load_line_config("exp2-restricted"), EnvConfig(episode_minutes=1), 0)
+    views = [AgentView(shared, i) for i in range(2)]
+    errors: list[BaseException] = []
+
+    def agent_0() -> None:
+        views[0].reset()
+        views[0].reset()
+
+    def agent_1() -> None:
+        try:
+            views[1].reset()
+            for _ in range(100):
+                if views[1].step(views[1].actions.wait)[3]:
+                    views[1].reset()
+        except BaseException as exc:
+            errors.append(exc)
+
+    threads = [threading.Thread(target=f, daemon=True) for f in (agent_0, agent_1)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(10)
+    assert not any(t.is_alive() for t in threads), "view 1 waits forever"
+    assert len(errors) == 1 and isinstance(errors[0], RuntimeError)
+    assert "loader 0's view" in str(errors[0]) and "ended without close()" in str(errors[0])
 
 
 # ---------------------------------------------------------------------------- item 11
