@@ -370,6 +370,7 @@ def _truncate(path: Path) -> None:
 DAMAGE = {
     "missing model": ("agent_1.zip", lambda p, old: p.unlink()),
     "truncated model": ("agent_0.zip", lambda p, old: _truncate(p)),
+    "missing state": ("state.json", lambda p, old: p.unlink()),
     "empty state": ("state.json", lambda p, old: p.write_text("")),
     "truncated state": ("state.json", lambda p, old: _truncate(p)),
     "models of two checkpoints": ("agent_1.zip", lambda p, old: shutil.copy(old, p)),

@@ -166,6 +166,8 @@ class Checkpoint:
 
 
 def _read_state_file(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        raise ConfigError(f"{path} is missing")
     try:
         text = path.read_text(encoding="utf-8")
     except UnicodeDecodeError:
@@ -404,6 +406,9 @@ class RunDirectory:
         current = self._current()
         if current is None:
             recorded = self.metric_episodes()
+            legacy = Checkpoint(self.root, {}, legacy=True)
+            if any(legacy.model_path(i).is_file() for i in self.agent_indices()):
+                raise ConfigError(f"{legacy.state_path} is missing")
             if recorded:
                 raise ConfigError(
                     f"{self.root} has {len(recorded)} episode(s) in metrics.csv but no "
