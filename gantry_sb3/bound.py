@@ -1,40 +1,87 @@
-"""A computed upper bound on the throughput of a line.
+"""A proven upper bound on the parts any controller can finish in one episode.
 
-Three resources limit how many workpieces can be finished in an episode of T seconds that
-starts with an empty line. Each gives a count no controller can exceed; the bound is the least.
+What it bounds: the number of workpieces delivered to Conveyor_Out (``LineStats.finished``) in
+an episode of T seconds that starts as :meth:`Line.reset` leaves the line (empty machines and
+grippers, loaders at their start stations, the first arrival at t = 0), for *every* controller
+and every realisation of the random streams: each term holds in every episode, surely, not
+only in expectation. Stochastic processing is taken at its shortest (``t - spread``), uniform
+arrival intervals at their shortest; failures only remove workpieces and time, so they are
+left out. The derivation, term by term, is in ``docs/bound.md``. In short:
 
-* Arrivals: one workpiece at t = 0 and then at most one per shortest arrival interval, so
-  ``finished <= 1 + T / interval_min``.
-* Machines of step k: every finished workpiece occupied one machine of step k for at least
-  unload + shortest processing + load seconds (a failure only adds time), and m_k machines
-  offer m_k * T machine-seconds: ``finished <= m_k * T / (unload + p_min + load)``.
-* Loaders: every finished workpiece needs K+1 loads and K+1 unloads and must be carried the
-  whole track, Conveyor_In to Conveyor_Out, each carry being at least one drive. With L loaders:
-  ``finished <= L * T / ((K+1) (load + unload + overhead) + track length)``.
-  Work areas sharpen this: transfer j (step j-1 to step j, Conveyor_In being step -1 and
-  Conveyor_Out step K) can only be done by loaders whose area holds a station of both steps,
-  and costs load + unload + overhead + the shortest drive between the two steps. For every set S
-  of transfers, the loaders able to do any of them have |loaders(S)| * T seconds, so
-  ``finished <= |loaders(S)| * T / sum_{j in S} cost_j``.
+* **start-up**: the first part cannot be delivered before it has been carried through every
+  step (earliest load, drive, unload and processing times along the fastest route). Every
+  resource below only counts the part of the episode in which it can do work for a part that
+  is delivered by T.
+* **arrivals**: the n-th workpiece arrives no earlier than (n-1) times the shortest interval,
+  and a part delivered by T arrived at least the start-up time before T.
+* **machines**: a machine holds each of its workpieces from the start of the unload into it
+  to the end of the load out of it (unload + processing + load), and between two workpieces
+  the loader that took the first one must leave (a drive overhead) and the next one must drive
+  in over an adjacent segment.
+* **loaders**: per part it carries from station a to station b, a loader spends load +
+  unload, at least one drive overhead, and drives the track between a and b twice: loaded,
+  and back empty (every loaded crossing of a segment must be undone by an empty one, except
+  once). Between two carries it drives again (another overhead) or waits at the machine for
+  processing. Where work areas overlap the carries can be split between neighbours; the
+  bound takes the most favourable split (a small linear programme over the routes of the
+  parts: which machine of each step, which loader for each transfer), together with the
+  machines' and the arrivals' limits.
 
-Empty drives, waiting and blocking are ignored, so the bound is not tight; it is a true bound.
+The linear programme's optimum is certified by its dual: for any non-negative prices on the
+resources, (priced budgets) / (cheapest priced route) bounds the parts, so the reported figure
+is a valid bound even if the solver's arithmetic were off (it would only be looser).
+Not modelled (so the bound is not tight there): the mutual exclusion of neighbours at shared
+stations and blocking, machine failures, and waiting for arrivals in the middle of an episode.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from itertools import combinations
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
 
 from gantry_sb3.sim.config import LineConfig
+
+_EPS = 1e-9
+
+
+@dataclass(frozen=True)
+class BoundTerm:
+    """One resource's limit: at most ``max_finished`` parts in the episode."""
+
+    name: str
+    max_finished: int  # whole parts: ``count`` rounded down
+    per_hour: float
+    note: str  # what the term counts, in a few words
+    count: float  # the term as derived, before rounding down to whole parts
+
+    def as_dict(self) -> dict[str, object]:
+        return {
+            "name": self.name,
+            "max_finished": self.max_finished,
+            "count": self.count,
+            "per_hour": self.per_hour,
+            "note": self.note,
+        }
 
 
 @dataclass(frozen=True)
 class ThroughputBound:
-    per_hour: float  # the bound, as throughput per hour over the episode length
-    max_finished: float  # the bound as a count of finished workpieces in the episode
+    per_hour: float  # the bound: at most max_finished parts, over the episode's hours
+    max_finished: int  # the bound as a count of parts finished in the episode
     episode_seconds: float
-    limits: dict[str, float]  # each resource's bound, per hour
-    binding: str  # which resource gives the bound
+    limits: dict[str, float]  # each term, per hour
+    binding: str  # the term that gives the bound
+    terms: tuple[BoundTerm, ...] = ()
+    first_delivery_seconds: float = 0.0  # no part can be finished earlier
+    long_run_per_hour: float = math.inf  # what per_hour tends to for very long episodes
+
+    def percent(self, throughput_per_hour: float) -> float:
+        """A throughput as percent of the bound (nan if the bound is 0: nothing can finish)."""
+        if self.per_hour <= 0:
+            return math.nan
+        return 100.0 * throughput_per_hour / self.per_hour
 
     def as_dict(self) -> dict[str, object]:
         return {
@@ -43,73 +90,390 @@ class ThroughputBound:
             "episode_seconds": self.episode_seconds,
             "binding": self.binding,
             "limits_per_hour": self.limits,
+            "terms": [t.as_dict() for t in self.terms],
+            # None where nothing can be finished at all (no route: infinite start-up)
+            "first_delivery_seconds": _finite_or_none(self.first_delivery_seconds),
+            "long_run_per_hour": _finite_or_none(self.long_run_per_hour),
         }
 
 
-def throughput_bound(config: LineConfig, episode_seconds: float = 7200.0) -> ThroughputBound:
-    """Upper bound on finished workpieces (and per hour) in an episode of the given length."""
-    T = float(episode_seconds)
-    if T <= 0:
-        raise ValueError("episode_seconds must be positive")
-    counts: dict[str, float] = {}
-    iv = config.arrival_interval
-    iv_min = iv[0] if isinstance(iv, tuple) else iv
-    counts["arrivals"] = 1.0 + T / iv_min
+def _finite_or_none(x: float) -> float | None:
+    return x if math.isfinite(x) else None
 
-    p_min = [p - config.processing_spread for p in config.step_processing_times]
-    handling = config.load_time + config.unload_time
-    for k, (m, p) in enumerate(zip(config.machines, p_min, strict=True)):
-        counts[f"machines of step {k + 1}"] = m * T / (handling + p)
 
-    names = config.station_names
-    steps = config.station_steps
-    n = len(names)
+def percent_of_bound(throughput_per_hour: float, bound: ThroughputBound) -> float:
+    """``bound.percent(throughput_per_hour)``: throughput as percent of the upper bound."""
+    return bound.percent(throughput_per_hour)
+
+
+# ---------------------------------------------------------------------------------------
+# The line as the bound sees it
+# ---------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Arc:
+    """Transfer j of a part from station a to station b by loader i."""
+
+    j: int
+    a: int
+    b: int
+    i: int
+    dist: float
+
+
+@dataclass
+class _Model:
+    """Routes, costs and budgets of one line and episode length (see the module docstring)."""
+
+    arcs: list[_Arc]
+    machines: list[int]  # usable machines (on some route)
+    machine_cost: dict[int, float]  # seconds per part, gap to the next part included
+    machine_budget: dict[int, float]
+    machine_step: dict[int, int]
+    loader_cost: dict[int, list[float]]  # per arc index, for the arc's loader
+    loader_budget: list[float]
+    arrival_budget: float
+    first_delivery: float
+    n_layers: int
+    out_station: int
+    loaders_with_arcs: list[int] = field(default_factory=list)
+
+
+def _layers(cfg: LineConfig) -> list[list[int]]:
+    """Stations a part visits, in order: Conveyor_In, each step's machines, Conveyor_Out."""
+    steps = cfg.station_steps
+    n = len(steps)
+    return [[0], *([s for s in range(n) if steps[s] == k] for k in range(cfg.steps)), [n - 1]]
+
+
+def _model(cfg: LineConfig, T: float, long_run: bool = False) -> _Model:
+    """Costs and budgets; ``long_run``: budgets per second without start-up (T -> infinity)."""
     cum = [0.0]
-    for t in config.segment_times:
+    for t in cfg.segment_times:
         cum.append(cum[-1] + t)
-    n_steps = config.steps
-    loaders = len(config.loaders)
-    per_piece = (n_steps + 1) * (handling + config.drive_overhead) + cum[-1]
-    counts["loaders (handling and track)"] = loaders * T / per_piece
-
-    # Stations of "step" j for transfers: -1 = Conveyor_In, K = Conveyor_Out.
-    def stations_of(j: int) -> list[int]:
-        if j < 0:
-            return [0]
-        if j >= n_steps:
-            return [n - 1]
-        return [s for s in range(n) if steps[s] == j]
-
-    costs: list[float] = []
-    able: list[set[int]] = []
-    for j in range(n_steps + 1):
-        src, dst = stations_of(j - 1), stations_of(j)
-        who = set()
-        shortest = float("inf")
-        for i, (lo, hi) in enumerate(config.areas):
-            for a in src:
-                for b in dst:
-                    if lo <= a <= hi and lo <= b <= hi:
-                        who.add(i)
-                        shortest = min(shortest, abs(cum[b] - cum[a]))
-        costs.append(handling + config.drive_overhead + shortest)
-        able.append(who)
-    best_sets = float("inf")
-    for r in range(1, n_steps + 2):
-        for subset in combinations(range(n_steps + 1), r):
-            who = set().union(*(able[j] for j in subset))
-            if not who:  # no loader can do a transfer: nothing can ever be finished
-                best_sets = 0.0
+    layers = _layers(cfg)
+    n = len(cum)
+    areas = cfg.areas
+    starts = cfg.start_stations
+    ld, ul, oh = cfg.load_time, cfg.unload_time, cfg.drive_overhead
+    p_min = [p - cfg.processing_spread for p in cfg.step_processing_times]
+    step_of = {s: k for k, layer in enumerate(layers[1:-1]) for s in layer}
+    arcs = [
+        _Arc(j, a, b, i, abs(cum[b] - cum[a]))
+        for j in range(len(layers) - 1)
+        for a in layers[j]
+        for b in layers[j + 1]
+        for i, (lo, hi) in enumerate(areas)
+        if lo <= a and b <= hi
+    ]
+    # Earliest times along the fastest routes (no waiting, no blocking, shortest processing).
+    ready = {0: 0.0}  # earliest start of a load at the station
+    arrive: dict[int, float] = {}  # earliest start of an unload into the machine
+    first_delivery = math.inf
+    for j in range(len(layers) - 1):
+        for arc in arcs:
+            if arc.j != j or arc.a not in ready:
                 continue
-            best_sets = min(best_sets, len(who) * T / sum(costs[j] for j in subset))
-    counts["loaders by work area"] = best_sets
+            t = ready[arc.a] + ld + oh + arc.dist
+            if arc.b == n - 1:
+                first_delivery = min(first_delivery, t + ul)
+            elif t < arrive.get(arc.b, math.inf):
+                arrive[arc.b] = t
+        for b in layers[j + 1]:
+            if b in arrive:
+                ready[b] = arrive[b] + ul + p_min[step_of[b]]
+    after_load = {n - 1: -math.inf}  # earliest time from a load's end to the delivery's end
+    for j in range(len(layers) - 2, -1, -1):
+        for arc in arcs:
+            if arc.j != j or arc.b not in after_load:
+                continue
+            rest = 0.0 if arc.b == n - 1 else p_min[step_of[arc.b]] + ld + after_load[arc.b]
+            t = oh + arc.dist + ul + rest
+            if t < after_load.get(arc.a, math.inf):
+                after_load[arc.a] = t
+    # A route uses only stations a part can reach and leave.
+    arcs = [
+        arc
+        for arc in arcs
+        if arc.a in ready and (arc.b == n - 1 or (arc.b in ready and arc.b in after_load))
+    ]
 
-    binding = min(counts, key=lambda k: counts[k])
-    per_hour = {k: v * 3600.0 / T for k, v in counts.items()}
-    return ThroughputBound(
-        per_hour=per_hour[binding],
-        max_finished=counts[binding],
-        episode_seconds=T,
-        limits=per_hour,
-        binding=binding,
+    def after_unload(b: int) -> float:
+        return 0.0 if b == n - 1 else p_min[step_of[b]] + ld + after_load[b]
+
+    machines = sorted({arc.b for arc in arcs if arc.b != n - 1})
+    machine_cost, machine_budget = {}, {}
+    seg = cfg.segment_times
+    for b in machines:
+        # The loader that took the last part leaves (an overhead), the next one drives in.
+        gap = oh + min(seg[b - 1], seg[b])
+        machine_cost[b] = ul + p_min[step_of[b]] + ld + gap
+        if long_run:
+            machine_budget[b] = 1.0
+        else:
+            window = T - arrive[b] - after_load[b]
+            machine_budget[b] = max(0.0, window + gap)
+
+    loader_cost: dict[int, list[float]] = {}
+    loader_budget = []
+    with_arcs = []
+    for i, (lo, hi) in enumerate(areas):
+        mine = [arc for arc in arcs if arc.i == i]
+        if not mine:
+            loader_budget.append(0.0)
+            continue
+        with_arcs.append(i)
+        # Between two carries: a drive (an overhead) or a wait for processing at the machine.
+        p_in_area = [p_min[step_of[s]] for s in range(lo, hi + 1) if s in step_of]
+        gap = min([oh, *p_in_area])
+        loader_cost[i] = [ld + ul + oh + gap + 2.0 * arc.dist for arc in arcs]
+        if long_run:
+            loader_budget.append(1.0)
+            continue
+
+        def reach(a: int, i: int = i) -> float:
+            s = starts[i]
+            return 0.0 if a == s else oh + abs(cum[a] - cum[s])
+
+        begin = min(max(ready[arc.a], reach(arc.a)) for arc in mine)
+        end = min(after_unload(arc.b) for arc in mine)
+        span = cum[hi] - cum[lo]  # the one crossing per segment that needs no return
+        loader_budget.append(max(0.0, T - begin - end + span + gap))
+
+    iv = cfg.arrival_interval
+    iv_min = iv[0] if isinstance(iv, tuple) else iv
+    if long_run:
+        arrival_budget = 1.0 / iv_min
+    elif first_delivery > T + _EPS:
+        arrival_budget = 0.0
+    else:
+        arrival_budget = 1.0 + (T - first_delivery) / iv_min
+    return _Model(
+        arcs=arcs,
+        machines=machines,
+        machine_cost=machine_cost,
+        machine_budget=machine_budget,
+        machine_step=step_of,
+        loader_cost=loader_cost,
+        loader_budget=loader_budget,
+        arrival_budget=arrival_budget,
+        first_delivery=first_delivery,
+        n_layers=len(layers),
+        out_station=n - 1,
+        loaders_with_arcs=with_arcs,
     )
+
+
+# ---------------------------------------------------------------------------------------
+# Certified limits: priced budgets over the cheapest priced route
+# ---------------------------------------------------------------------------------------
+
+
+def _cheapest_route(m: _Model, arc_cost: list[float], per_part: float) -> float:
+    """Cheapest route Conveyor_In -> Conveyor_Out under the given arc costs (layered DAG)."""
+    best = {0: per_part}
+    for j in range(m.n_layers - 1):
+        nxt: dict[int, float] = {}
+        for k, arc in enumerate(m.arcs):
+            if arc.j == j and arc.a in best:
+                c = best[arc.a] + arc_cost[k]
+                if c < nxt.get(arc.b, math.inf):
+                    nxt[arc.b] = c
+        best = nxt
+    return best.get(m.out_station, math.inf)
+
+
+def _certified(
+    m: _Model,
+    loader_price: dict[int, float],
+    machine_price: dict[int, float],
+    arrival_price: float,
+) -> float:
+    """Parts <= sum(price * budget) / cheapest route priced at these (non-negative) prices."""
+    lam = {i: max(0.0, v) for i, v in loader_price.items()}
+    mu = {b: max(0.0, v) for b, v in machine_price.items()}
+    alpha = max(0.0, arrival_price)
+    cost = []
+    for k, arc in enumerate(m.arcs):
+        c = lam.get(arc.i, 0.0) * m.loader_cost[arc.i][k] if arc.i in m.loader_cost else 0.0
+        if arc.b in mu:
+            c += mu[arc.b] * m.machine_cost[arc.b]
+        cost.append(c)
+    route = _cheapest_route(m, cost, alpha)
+    if math.isinf(route):
+        return 0.0  # no route at all: nothing can be finished
+    budget = (
+        alpha * m.arrival_budget
+        + sum(v * m.loader_budget[i] for i, v in lam.items())
+        + sum(v * m.machine_budget[b] for b, v in mu.items())
+    )
+    if route <= _EPS:
+        return math.inf  # these prices do not limit every route
+    return budget / route
+
+
+def _simplex_max(c: np.ndarray, A: np.ndarray, b: np.ndarray) -> tuple[float, np.ndarray]:
+    """max c.x s.t. A x <= b, x >= 0, with b >= 0 (x = 0 is feasible); returns (value, duals).
+
+    Dense tableau, Bland's rule (no cycling on the many degenerate flow rows). The duals are
+    only used as prices for :func:`_certified`, which checks them.
+    """
+    m, nv = A.shape
+    tab = np.zeros((m + 1, nv + m + 1))
+    tab[:m, :nv] = A
+    tab[:m, nv : nv + m] = np.eye(m)
+    tab[:m, -1] = b
+    tab[m, :nv] = -c
+    basis = list(range(nv, nv + m))
+    for _ in range(50 * (m + nv) + 100):
+        entering = next((k for k in range(nv + m) if tab[m, k] < -_EPS), -1)
+        if entering < 0:
+            break
+        col = tab[:m, entering]
+        ratios = [(tab[r, -1] / col[r], basis[r], r) for r in range(m) if col[r] > _EPS]
+        if not ratios:
+            return math.inf, np.zeros(m)  # unbounded: cannot happen with our budgets
+        _ratio, _var, row = min(ratios)
+        tab[row] /= tab[row, entering]
+        for r in range(m + 1):
+            if r != row and tab[r, entering] != 0.0:
+                tab[r] -= tab[r, entering] * tab[row]
+        basis[row] = entering
+    return float(tab[m, -1]), tab[m, nv : nv + m].copy()
+
+
+def _lp_limit(
+    m: _Model, loaders: list[int], with_machines: bool, with_arrivals: bool
+) -> tuple[float, float]:
+    """Most parts under the chosen resources' budgets, over every split of the routes.
+
+    Returns (certified, primal): the bound from the optimal prices (see :func:`_certified`),
+    and the linear programme's own optimum, which it equals up to rounding.
+    """
+    arcs = m.arcs
+    if not arcs:
+        return 0.0, 0.0
+    n_arcs = len(arcs)
+    nv = n_arcs + 1  # arc flows, then N (parts delivered)
+    rows: list[np.ndarray] = []
+    rhs: list[float] = []
+    kinds: list[tuple[str, int]] = []
+    # Flow: out of a machine <= into it, N <= into Conveyor_Out (see docs/bound.md).
+    for b in m.machines:
+        row = np.zeros(nv)
+        for k, arc in enumerate(arcs):
+            if arc.a == b:
+                row[k] += 1.0
+            if arc.b == b:
+                row[k] -= 1.0
+        rows.append(row)
+        rhs.append(0.0)
+        kinds.append(("flow", b))
+    row = np.zeros(nv)
+    row[n_arcs] = 1.0
+    for k, arc in enumerate(arcs):
+        if arc.b == m.out_station:
+            row[k] -= 1.0
+    rows.append(row)
+    rhs.append(0.0)
+    kinds.append(("flow", m.out_station))
+    for i in loaders:
+        row = np.zeros(nv)
+        for k, arc in enumerate(arcs):
+            if arc.i == i:
+                row[k] = m.loader_cost[i][k]
+        rows.append(row)
+        rhs.append(m.loader_budget[i])
+        kinds.append(("loader", i))
+    if with_machines:
+        for b in m.machines:
+            row = np.zeros(nv)
+            for k, arc in enumerate(arcs):
+                if arc.b == b:
+                    row[k] = m.machine_cost[b]
+            rows.append(row)
+            rhs.append(m.machine_budget[b])
+            kinds.append(("machine", b))
+    if with_arrivals:
+        row = np.zeros(nv)
+        row[n_arcs] = 1.0
+        rows.append(row)
+        rhs.append(m.arrival_budget)
+        kinds.append(("arrivals", 0))
+    c = np.zeros(nv)
+    c[n_arcs] = 1.0
+    # Scale rows to similar magnitudes for the float pivots (the prices are rescaled back).
+    A = np.array(rows)
+    scale = np.maximum(np.abs(A).max(axis=1), 1.0)
+    primal, duals = _simplex_max(c, A / scale[:, None], np.array(rhs) / scale)
+    duals = duals / scale
+    loader_price = {i: float(duals[r]) for r, (kind, i) in enumerate(kinds) if kind == "loader"}
+    machine_price = {b: float(duals[r]) for r, (kind, b) in enumerate(kinds) if kind == "machine"}
+    arrival_price = sum(float(duals[r]) for r, (kind, _) in enumerate(kinds) if kind == "arrivals")
+    return _certified(m, loader_price, machine_price, arrival_price), primal
+
+
+def _floor(count: float) -> int:
+    """Parts are whole: the largest integer not above a (float-rounded) count."""
+    return max(0, math.floor(count + 1e-7 * max(1.0, abs(count))))
+
+
+def throughput_bound(config: LineConfig, episode_seconds: float = 7200.0) -> ThroughputBound:
+    """Upper bound on the parts finished (and per hour) in an episode of the given length."""
+    T = float(episode_seconds)
+    if not (math.isfinite(T) and T > 0):
+        raise ValueError(f"episode_seconds must be a positive finite number, got {episode_seconds}")
+    m = _model(config, T)
+    values: list[tuple[str, float, str]] = []
+    values.append(("arrivals", m.arrival_budget, "first arrival at 0, then the shortest interval"))
+    for k in range(config.steps):
+        step_machines = [b for b in m.machines if m.machine_step[b] == k]
+        count = sum(m.machine_budget[b] / m.machine_cost[b] for b in step_machines)
+        values.append(
+            (f"machines of step {k + 1}", count, "unload + processing + load, and the handover")
+        )
+    for i in m.loaders_with_arcs:
+        count = _certified(m, {i: 1.0}, {}, 0.0)
+        if math.isfinite(count):
+            values.append(
+                (f"loader {i + 1}", count, "its least share: handling, drives out and back")
+            )
+    if len(m.loaders_with_arcs) > 1:
+        count, _ = _lp_limit(m, m.loaders_with_arcs, with_machines=False, with_arrivals=False)
+        values.append(("loaders sharing the work", count, "the most favourable split (LP)"))
+    combined, _ = _lp_limit(m, m.loaders_with_arcs, with_machines=True, with_arrivals=True)
+    values.append(("all resources together", combined, "loaders, machines and arrivals (LP)"))
+
+    # Every term is a valid bound; the least is the bound (the combined LP is never above the
+    # others in exact arithmetic, the minimum guards against its rounding).
+    terms = []
+    for name, count, note in values:
+        if not math.isfinite(count):
+            continue  # prices that leave some route free (a solver slip): no limit, skip it
+        whole = _floor(count)
+        terms.append(BoundTerm(name, whole, whole * 3600.0 / T, note, count))
+    best = min(t.max_finished for t in terms)
+    binding = next(t.name for t in terms if t.max_finished == best)
+    if m.first_delivery > T:
+        binding = "start-up"  # the episode ends before the first part can be through the line
+    long_run = _long_run_per_hour(config)
+    return ThroughputBound(
+        per_hour=best * 3600.0 / T,
+        max_finished=best,
+        episode_seconds=T,
+        limits={t.name: t.per_hour for t in terms},
+        binding=binding,
+        terms=tuple(terms),
+        first_delivery_seconds=m.first_delivery,
+        long_run_per_hour=long_run,
+    )
+
+
+def _long_run_per_hour(config: LineConfig) -> float:
+    """The combined limit's rate without start-up and run-out: what per_hour tends to."""
+    m = _model(config, 1.0, long_run=True)
+    rate, _ = _lp_limit(m, m.loaders_with_arcs, with_machines=True, with_arrivals=True)
+    if not math.isfinite(rate):
+        rate = m.arrival_budget
+    return rate * 3600.0

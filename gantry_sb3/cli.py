@@ -138,20 +138,35 @@ def simulate(
 def bound(
     preset: PresetOpt = None,
     config: ConfigOpt = None,
-    hours: Annotated[float, typer.Option(min=0.001, help="episode length the bound is for")] = 2.0,
+    hours: Annotated[float, typer.Option(help="episode length the bound is for")] = 2.0,
     json_out: JsonOpt = False,
 ) -> None:
-    """Upper bound on a line's throughput (arrivals, machines, loaders); see gantry_sb3.bound."""
+    """Upper bound on the parts any controller can finish in an episode; each term, see docs/bound.md."""
+    import math
+
     from gantry_sb3.bound import throughput_bound
 
+    if not (math.isfinite(hours) and hours > 0):
+        fail(f"--hours must be a positive finite number of hours, got {hours}")
     cfg = _line_config(preset, config)
     b = throughput_bound(cfg, hours * 3600.0)
     if json_out:
-        typer.echo(json.dumps(b.as_dict()))
+        typer.echo(json.dumps({"hours": hours, **b.as_dict()}))
         return
-    typer.echo(f"upper bound: {b.per_hour:.1f} parts/h over {hours:g} h (binding: {b.binding})")
-    for name, v in b.limits.items():
-        typer.echo(f"  {name:32s} {v:8.1f} /h")
+    typer.echo(
+        f"upper bound: {b.per_hour:.1f} parts/h, at most {b.max_finished} parts in {hours:g} h, "
+        f"for every controller in every episode (binding: {b.binding})"
+    )
+    first = b.first_delivery_seconds
+    typer.echo(
+        f"no part can be finished before {first:.2f} s; long-run rate {b.long_run_per_hour:.1f}/h"
+        if math.isfinite(first)
+        else "no route from Conveyor_In to Conveyor_Out: nothing can be finished"
+    )
+    typer.echo(f"  {'term':32s} {'parts':>6s} {'/h':>8s}")
+    for t in b.terms:
+        mark = "*" if t.name == b.binding else " "
+        typer.echo(f"{mark} {t.name:32s} {t.max_finished:6d} {t.per_hour:8.1f}  {t.note}")
 
 
 @app.command()

@@ -193,8 +193,20 @@ def generate_line(
     machine_cycle = max(
         (unload_time + p + load_time) / m for p, m in zip(processing, m_per_step, strict=True)
     )
-    # Loaders: every workpiece needs steps + 1 carries and the track twice (out and back).
-    loader_cycle = ((n_steps + 1) * (handling + 2 * overhead) + 2 * sum(travel)) / n_loaders
+    # Loaders: each carries every workpiece through its own run of transfers and drives back,
+    # so per workpiece it needs its transfers' handling and overheads and twice its stretch
+    # of track (overlap can only lighten this).
+    position = [0.0]
+    for t in travel:
+        position.append(position[-1] + t)
+    bounds = [0, *cuts, n_steps + 1]
+    first_station = [0, *np.cumsum([1, *m_per_step]).tolist()]  # of steps -1 .. n_steps
+    last_station = [0, *(np.cumsum(m_per_step).tolist()), n_stations - 1]
+    loader_cycle = max(
+        (bounds[i + 1] - bounds[i]) * (handling + 2 * overhead)
+        + 2 * (position[last_station[bounds[i + 1]]] - position[first_station[bounds[i]]])
+        for i in range(n_loaders)
+    )
     capacity_cycle = max(machine_cycle, loader_cycle)
     load_drawn = _uniform(rng, "arrival_load", 3)
     offered = arrival_load if arrival_load is not None else load_drawn
