@@ -104,7 +104,7 @@ def make_env() -> gym.Env | VecEnv:
     or the synthetic masked env (``--env synthetic``), which isolates the learner's cost."""
     if ENV_KIND == "synthetic":
         return SyntheticMaskedEnv()
-    from gantry_sb3.config import load_line_config
+    from gantry_sb3.config.files import load_line_config
     from gantry_sb3.wrappers import SharedLine
 
     view = SharedLine(load_line_config("exp2-restricted"), seed=0).view(0)

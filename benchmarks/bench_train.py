@@ -14,8 +14,8 @@ import platform
 import shutil
 from pathlib import Path
 
-from gantry_sb3.evaluation import evaluate_models
-from gantry_sb3.learning.config import load_run_config
+from gantry_sb3.config.run import load_run_config
+from gantry_sb3.learning.evaluation import evaluate_models
 from gantry_sb3.learning.models import load_model
 from gantry_sb3.learning.rundir import RunDirectory
 from gantry_sb3.learning.trainer import Trainer

@@ -22,7 +22,7 @@ import time
 
 import numpy as np
 
-from gantry_sb3.presets import load_preset, preset_names
+from gantry_sb3.config.files import load_preset, preset_names
 from gantry_sb3.sim import FifoController, LineConfig
 from gantry_sb3.wrappers import EnvConfig, SharedLine
 

@@ -33,7 +33,7 @@ from typing import Any
 
 import yaml
 
-from gantry_sb3.config import load_raw
+from gantry_sb3.config.files import load_raw
 from gantry_sb3.learning.rundir import RunDirectory, read_metrics
 from gantry_sb3.sweep import episodes_to_fraction
 

@@ -41,7 +41,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from gantry_sb3.sim.config import LineConfig
+from gantry_sb3.config.line import LineConfig
 
 _EPS = 1e-9
 

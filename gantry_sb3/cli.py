@@ -11,10 +11,10 @@ from typing import TYPE_CHECKING, Annotated, Any, NoReturn
 
 import typer
 
-from gantry_sb3.presets import ConfigError
+from gantry_sb3.config.files import ConfigError
 
 if TYPE_CHECKING:  # the CLI imports heavy modules lazily, inside the commands
-    from gantry_sb3.learning.config import RunConfig
+    from gantry_sb3.config.run import RunConfig
     from gantry_sb3.learning.rundir import RunDirectory
     from gantry_sb3.sim import LineConfig
 
@@ -41,7 +41,7 @@ JsonOpt = Annotated[bool, typer.Option("--json", help="print one JSON object")]
 
 def _line_config(preset: str | None, config: Path | None) -> LineConfig:
     """The line of a preset or file, validated with the file's other sections, as `train` does."""
-    from gantry_sb3.learning.config import load_run_config
+    from gantry_sb3.config.run import load_run_config
 
     try:
         return load_run_config(preset, config).line
@@ -68,7 +68,7 @@ class Policy(str, Enum):
 @app.command()
 def presets() -> None:
     """List the shipped presets."""
-    from gantry_sb3.presets import preset_description, preset_names
+    from gantry_sb3.config.files import preset_description, preset_names
 
     for name in preset_names():
         typer.echo(f"{name:32s} {preset_description(name)}")
@@ -86,7 +86,7 @@ def simulate(
 ) -> None:
     """Run a hand-written controller on a line and report throughput."""
     from gantry_sb3.sim import FifoController, HeuristicController, Line, RandomController
-    from gantry_sb3.stats import summarize
+    from gantry_sb3.sim.stats import summarize
 
     _check_hours(hours)
     _check_seed(seed)
@@ -315,7 +315,7 @@ def train(
     progress: Annotated[bool, typer.Option(help="show a progress bar")] = True,
 ) -> None:
     """Train one model per loader (independent learners) and write a run directory."""
-    from gantry_sb3.learning.config import load_run_config, run_config_from_file
+    from gantry_sb3.config.run import load_run_config, run_config_from_file
     from gantry_sb3.learning.rundir import RunDirectory
 
     try:
@@ -550,15 +550,15 @@ def evaluate(
 ) -> None:
     """Validate saved models greedily (masks applied) against FIFO, heuristic, random and the bound."""
     from gantry_sb3.bound import throughput_bound
-    from gantry_sb3.config import DEFAULT_PRESET
-    from gantry_sb3.evaluation import (
+    from gantry_sb3.config.files import DEFAULT_PRESET
+    from gantry_sb3.config.run import load_run_config, run_config_from_file
+    from gantry_sb3.learning.evaluation import (
         MaskedRandom,
         check_spaces,
         evaluate_agents,
         load_agent,
         run_episodes,
     )
-    from gantry_sb3.learning.config import load_run_config, run_config_from_file
     from gantry_sb3.learning.rundir import RunDirectory
     from gantry_sb3.sim import FifoController, HeuristicController
 

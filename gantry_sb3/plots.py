@@ -11,7 +11,7 @@
     (``--save-replay``, the study's figure), else counted in a greedy validation of 2 × 2 h.
 
 Validation is greedy and masked, with episode seeds ``seed, seed+1, ...`` (as in
-:mod:`gantry_sb3.evaluation`). A single-agent run (``training.sarl``) is stepped on its own
+:mod:`gantry_sb3.learning.evaluation`). A single-agent run (``training.sarl``) is stepped on its own
 :class:`~gantry_sb3.wrappers.GlobalView`, whose episode seeds are drawn from ``seed``, so on a
 line with failures its episodes differ from FIFO's. Runs without the chosen model zips get
 only the training curve (with a warning).
@@ -33,13 +33,13 @@ from typing import TYPE_CHECKING, Annotated, Any
 import numpy as np
 import typer
 
+from gantry_sb3.config.files import ConfigError
 from gantry_sb3.learning.rundir import RunDirectory, read_metrics
-from gantry_sb3.presets import ConfigError
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
-    from gantry_sb3.learning.config import RunConfig
+    from gantry_sb3.config.run import RunConfig
     from gantry_sb3.sim import LineConfig
 
 TRAINING_WINDOW = 50  # episodes of the moving average (the study's)
@@ -91,7 +91,7 @@ class Validation:
 # ---- reading runs -----------------------------------------------------------------------------
 def load_training_run(path: Path, name: str | None = None) -> TrainingRun:
     """Config, metrics and best episode of a run directory; ConfigError if it is not one."""
-    from gantry_sb3.learning.config import run_config_from_file
+    from gantry_sb3.config.run import run_config_from_file
 
     if not path.is_dir():
         raise ConfigError(f"{path} is not a run directory (no such directory)")
@@ -182,7 +182,7 @@ def _counts_by_name(names: Sequence[str], counts: Counter[int]) -> dict[str, int
 def _validate_per_loader(
     tr: TrainingRun, models: Sequence[Any], episodes: int, hours: float, seed: int
 ) -> tuple[list[float], list[Counter[int]]]:
-    from gantry_sb3.evaluation import PerLoader, run_episodes
+    from gantry_sb3.learning.evaluation import PerLoader, run_episodes
     from gantry_sb3.wrappers import ModelCoPlayer
 
     class CountingCoPlayer(ModelCoPlayer):
@@ -206,8 +206,8 @@ def _validate_per_loader(
 def _validate_global_view(
     tr: TrainingRun, model: Any, episodes: int, hours: float, seed: int
 ) -> tuple[list[float], list[Counter[int]]]:
-    from gantry_sb3.restrictions import LocalActions
     from gantry_sb3.wrappers import GlobalView
+    from gantry_sb3.wrappers.restrictions import LocalActions
 
     env_config = tr.config.env.model_copy(update={"episode_minutes": hours * 60.0})
     env = GlobalView(tr.config.line, env_config)
@@ -247,8 +247,8 @@ def _replay_counts(tr: TrainingRun, names: list[list[str]]) -> ActionCounts | No
 
 
 def _local_action_names(line_config: LineConfig) -> list[list[str]]:
-    from gantry_sb3.restrictions import LocalActions
     from gantry_sb3.sim import Line
+    from gantry_sb3.wrappers.restrictions import LocalActions
 
     line = Line(line_config)
     return [LocalActions(line, i).names for i in range(line.n_loaders)]
@@ -278,7 +278,7 @@ def validate(
 
 
 def fifo_deliveries(line_config: LineConfig, seed: int) -> list[float]:
-    from gantry_sb3.evaluation import run_episodes
+    from gantry_sb3.learning.evaluation import run_episodes
     from gantry_sb3.sim import FifoController
 
     ev = run_episodes(line_config, FifoController(), 1, DELIVERY_SECONDS / 3600.0, seed)

@@ -41,11 +41,11 @@ from typing import TYPE_CHECKING, Annotated, Any
 import typer
 import yaml
 
-from gantry_sb3.presets import ConfigError
-from gantry_sb3.stats import Summary, summarize
+from gantry_sb3.config.files import ConfigError
+from gantry_sb3.sim.stats import Summary, summarize
 
 if TYPE_CHECKING:
-    from gantry_sb3.learning.config import RunConfig
+    from gantry_sb3.config.run import RunConfig
     from gantry_sb3.learning.rundir import RunDirectory
 
 SECTIONS = ("line", "env", "agent", "training")
@@ -101,9 +101,9 @@ def split_values(text: str) -> list[str]:
 
 
 def _section_fields() -> dict[str, set[str]]:
-    from gantry_sb3.learning.config import AgentConfig, TrainingConfig
-    from gantry_sb3.sim.config import LineConfig
-    from gantry_sb3.wrappers.config import EnvConfig
+    from gantry_sb3.config.env import EnvConfig
+    from gantry_sb3.config.line import LineConfig
+    from gantry_sb3.config.run import AgentConfig, TrainingConfig
 
     models = {
         "line": LineConfig,
@@ -188,8 +188,8 @@ def trial_config(
     episodes: int | None,
 ) -> RunConfig:
     """The base config with one grid point's values (nested keys merged, not replaced)."""
-    from gantry_sb3.config import load_raw
-    from gantry_sb3.learning.config import load_run_config
+    from gantry_sb3.config.files import load_raw
+    from gantry_sb3.config.run import load_run_config
 
     for axis, i in point:
         if axis.key == PRESET_KEY:
@@ -322,7 +322,7 @@ def run_trial(
     """Train (or finish training) one run, validate its best and final models, save the JSON."""
     import torch
 
-    from gantry_sb3.evaluation import evaluate_agents, load_agent
+    from gantry_sb3.learning.evaluation import evaluate_agents, load_agent
     from gantry_sb3.learning.rundir import RunDirectory, atomic_write_text
 
     torch.set_num_threads(1)  # trials run side by side, one core each
@@ -358,7 +358,7 @@ def _injected_fault(name: str) -> Fault | None:
 
 def _tune_trial(params: dict[str, Any], trials: dict[str, dict[str, Any]]) -> None:
     """The Tune trainable: ``params["trial"]`` names one of ``trials``."""
-    from gantry_sb3.learning.config import RunConfig
+    from gantry_sb3.config.run import RunConfig
 
     report, _, _ = _tune_api()
     spec = trials[params["trial"]]

@@ -14,9 +14,8 @@ from typer.testing import CliRunner
 from gantry_sb3 import bound as bound_module
 from gantry_sb3.bound import percent_of_bound, throughput_bound
 from gantry_sb3.cli import app
-from gantry_sb3.config import load_line_config
-from gantry_sb3.evaluation import MaskedRandom
-from gantry_sb3.presets import preset_names
+from gantry_sb3.config.files import load_line_config, preset_names
+from gantry_sb3.learning.evaluation import MaskedRandom
 from gantry_sb3.sim import (
     FifoController,
     HeuristicController,

@@ -13,12 +13,11 @@ from typer.testing import CliRunner
 
 from gantry_sb3.bound import throughput_bound
 from gantry_sb3.cli import app
-from gantry_sb3.config import load_line_config
-from gantry_sb3.evaluation import MaskedRandom, run_episodes
-from gantry_sb3.learning.config import load_run_config
+from gantry_sb3.config.files import load_line_config, preset_names
+from gantry_sb3.config.run import load_run_config
+from gantry_sb3.learning.evaluation import MaskedRandom, run_episodes
 from gantry_sb3.learning.rundir import RunDirectory
 from gantry_sb3.learning.trainer import Trainer
-from gantry_sb3.presets import preset_names
 from gantry_sb3.sim import (
     FifoController,
     HeuristicController,

@@ -10,7 +10,7 @@ import pytest
 import typer
 from typer.testing import CliRunner
 
-from gantry_sb3.learning.config import load_run_config
+from gantry_sb3.config.run import load_run_config
 from gantry_sb3.learning.rundir import RunDirectory
 from gantry_sb3.learning.trainer import Trainer
 from gantry_sb3.plots import (

@@ -18,13 +18,12 @@ import yaml
 from typer.testing import CliRunner
 
 from gantry_sb3.cli import app
-from gantry_sb3.config import load_line_config
-from gantry_sb3.learning.config import MAX_SEED, load_run_config
+from gantry_sb3.config.files import ConfigError, load_line_config
+from gantry_sb3.config.line import MIN_ACTION_SECONDS
+from gantry_sb3.config.run import MAX_SEED, load_run_config
 from gantry_sb3.learning.rundir import RunDirectory
 from gantry_sb3.learning.trainer import Trainer
-from gantry_sb3.presets import ConfigError
 from gantry_sb3.sim import Line, LineConfig, LoaderConfig
-from gantry_sb3.sim.config import MIN_ACTION_SECONDS
 from gantry_sb3.wrappers import AgentView, EnvConfig, GlobalView, SharedLine
 
 runner = CliRunner()

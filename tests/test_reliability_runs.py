@@ -29,7 +29,7 @@ from typer.testing import CliRunner
 
 import gantry_sb3.presets
 from gantry_sb3.cli import app
-from gantry_sb3.learning.config import RunConfig, load_run_config
+from gantry_sb3.config.run import RunConfig, load_run_config
 from gantry_sb3.learning.recorder import EpisodeRecorder
 from gantry_sb3.learning.rundir import MetricsWriter, RunDirectory
 from gantry_sb3.learning.trainer import Trainer

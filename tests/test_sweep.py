@@ -18,9 +18,9 @@ import yaml
 from typer.testing import CliRunner, Result
 
 from gantry_sb3 import cli
-from gantry_sb3.learning.config import load_run_config
+from gantry_sb3.config.files import ConfigError, load_preset
+from gantry_sb3.config.run import load_run_config
 from gantry_sb3.learning.rundir import RunDirectory, read_metrics
-from gantry_sb3.presets import ConfigError, load_preset
 from gantry_sb3.sweep import (
     EVALUATION_FILE,
     FAULT_ENV,

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from gantry_sb3.learning.config import RunConfig, load_run_config
+from gantry_sb3.config.run import RunConfig, load_run_config
 from gantry_sb3.learning.models import load_model
 from gantry_sb3.learning.rundir import RunDirectory
 from gantry_sb3.learning.trainer import Trainer, TrainingError
@@ -88,7 +88,7 @@ def test_fault_in_one_thread_ends_the_run(tmp_path: Path) -> None:
 
 
 def test_existing_run_is_not_overwritten(tmp_path: Path) -> None:
-    from gantry_sb3.presets import ConfigError
+    from gantry_sb3.config.files import ConfigError
 
     run = train(tiny(), tmp_path / "run")
     with pytest.raises(ConfigError, match="exists"):

@@ -14,9 +14,8 @@ from gymnasium.utils.env_checker import check_env
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from gantry_sb3.presets import load_preset, preset_names
-from gantry_sb3.restrictions import ActionRules, Restriction, RestrictionConfig
-from gantry_sb3.rewards import RewardCalculator, RewardConfig
+from gantry_sb3.config.env import Restriction, RestrictionConfig, RewardConfig
+from gantry_sb3.config.files import load_preset, preset_names
 from gantry_sb3.sim import (
     Completion,
     FifoController,
@@ -36,6 +35,8 @@ from gantry_sb3.wrappers import (
     SharedLineAbortedError,
     run_threads,
 )
+from gantry_sb3.wrappers.restrictions import ActionRules
+from gantry_sb3.wrappers.rewards import RewardCalculator
 
 ALL_RULES = RestrictionConfig(enabled=tuple(range(1, 14)))
 CI, A, B, C, D, E, F, CO = range(8)  # stations of the 3x2 presets

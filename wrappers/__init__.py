@@ -4,8 +4,9 @@ PettingZoo's AEC environment lives in :mod:`gantry_sb3.wrappers.pettingzoo_env` 
 imported here, so this package works without the optional ``pettingzoo`` extra.
 """
 
+from gantry_sb3.config.env import EnvConfig
+
 from .agent_view import AgentView
-from .config import EnvConfig
 from .global_view import GlobalView
 from .observation import (
     Observation,

@@ -5,7 +5,7 @@ i and advances the shared line until loader i requests again. Machines finishing
 the other loaders' actions reach the agent only as a change of state between two of its own
 requests: every transition (s_t, a_t, r, s_t+1) ends with a_t fully executed, and none ends at
 another loader's request. The reward is that of a_t (from the simulator's reward type, through
-the line's :class:`~gantry_sb3.rewards.RewardCalculator`); ``info["duration"]`` is the simulated
+the line's :class:`~gantry_sb3.wrappers.rewards.RewardCalculator`); ``info["duration"]`` is the simulated
 time the transition took (for SMDP discounting).
 
 Episodes last ``EnvConfig.episode_minutes`` of simulated time and end with ``truncated=True``
@@ -33,8 +33,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from gantry_sb3.restrictions import ActionRules
 from gantry_sb3.sim.line import Completion, RewardType, index_of
+from gantry_sb3.wrappers.restrictions import ActionRules
 
 from .observation import make_observation
 from .shared import SharedLine

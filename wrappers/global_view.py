@@ -27,12 +27,12 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from gantry_sb3.restrictions import ActionRules
-from gantry_sb3.rewards import RewardCalculator
-from gantry_sb3.sim.config import LineConfig
+from gantry_sb3.config.env import EnvConfig
+from gantry_sb3.config.line import LineConfig
 from gantry_sb3.sim.line import Line, RewardType
+from gantry_sb3.wrappers.restrictions import ActionRules
+from gantry_sb3.wrappers.rewards import RewardCalculator
 
-from .config import EnvConfig
 from .observation import global_observation
 
 _REWARD_NAMES = [r.name for r in RewardType]

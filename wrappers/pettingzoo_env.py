@@ -31,12 +31,12 @@ except ImportError as exc:  # pragma: no cover - depends on the installed extras
     ) from exc
 from gymnasium import spaces
 
-from gantry_sb3.restrictions import ActionRules
-from gantry_sb3.rewards import RewardCalculator
-from gantry_sb3.sim.config import LineConfig
+from gantry_sb3.config.env import EnvConfig
+from gantry_sb3.config.line import LineConfig
 from gantry_sb3.sim.line import Line, index_of
+from gantry_sb3.wrappers.restrictions import ActionRules
+from gantry_sb3.wrappers.rewards import RewardCalculator
 
-from .config import EnvConfig
 from .observation import make_observation
 
 

@@ -41,13 +41,13 @@ from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 
-from gantry_sb3.restrictions import ActionRules
-from gantry_sb3.rewards import RewardCalculator
-from gantry_sb3.sim.config import LineConfig
+from gantry_sb3.config.env import EnvConfig
+from gantry_sb3.config.line import LineConfig
 from gantry_sb3.sim.controllers import FifoController
 from gantry_sb3.sim.line import Controller, Line
+from gantry_sb3.wrappers.restrictions import ActionRules
+from gantry_sb3.wrappers.rewards import RewardCalculator
 
-from .config import EnvConfig
 from .observation import Observation, make_observation
 
 if TYPE_CHECKING:

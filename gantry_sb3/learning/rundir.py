@@ -38,7 +38,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from gantry_sb3.presets import ConfigError
+from gantry_sb3.config.files import ConfigError
 
 METRIC_FIELDS = (
     "episode", "throughput_per_hour", "finished", "destroyed", "epsilon", "wall_seconds",

@@ -28,7 +28,8 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from gantry_sb3.learning.config import RunConfig
+from gantry_sb3.config.files import ConfigError
+from gantry_sb3.config.run import RunConfig
 from gantry_sb3.learning.models import build_model, load_model
 from gantry_sb3.learning.recorder import AgentEpisodeCallback, EpisodeRecorder
 from gantry_sb3.learning.rundir import (
@@ -38,7 +39,6 @@ from gantry_sb3.learning.rundir import (
     atomic_write_text,
 )
 from gantry_sb3.learning.vec_env import ViewVecEnv
-from gantry_sb3.presets import ConfigError
 from gantry_sb3.wrappers import AgentView, GlobalView, ModelCoPlayer, SharedLine
 
 # learn() runs until the episode budget stops it through the callback.

@@ -1,6 +1,6 @@
 """The production-line simulator. Knows nothing of Gymnasium or Stable-Baselines3."""
 
-from gantry_sb3.sim.config import FailureConfig, LineConfig, LoaderConfig
+from gantry_sb3.config.line import FailureConfig, LineConfig, LoaderConfig
 from gantry_sb3.sim.controllers import FifoController, HeuristicController, RandomController
 from gantry_sb3.sim.line import (
     ActionSpace,

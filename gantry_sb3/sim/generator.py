@@ -1,6 +1,6 @@
 """A seeded family of valid, runnable production lines.
 
-``generate_line(seed)`` draws one :class:`~gantry_sb3.sim.config.LineConfig`; the same seed
+``generate_line(seed)`` draws one :class:`~gantry_sb3.config.line.LineConfig`; the same seed
 always gives the same line. Keyword options pin a feature, so a benchmark can ask for "a
 3-loader stochastic line with failures" (``generate_line(7, loaders=3, stochastic=True,
 failures=True)``); unpinned features are drawn. ``line_family(n, seed)`` gives n lines.
@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from gantry_sb3.sim.config import FailureConfig, LineConfig, LoaderConfig, station_letter
+from gantry_sb3.config.line import FailureConfig, LineConfig, LoaderConfig, station_letter
 
 MAX_LOADERS = 4
 STEP_RANGE = (2, 5)

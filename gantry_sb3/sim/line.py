@@ -48,7 +48,7 @@ from typing import Protocol
 
 import numpy as np
 
-from gantry_sb3.sim.config import LineConfig
+from gantry_sb3.config.line import LineConfig
 
 
 class Kind(IntEnum):

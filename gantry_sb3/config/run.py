@@ -9,10 +9,9 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, NonNegativeInt, PositiveFloat, PositiveInt
 
-from gantry_sb3.config import load_raw, validate_section
-from gantry_sb3.presets import ConfigError
-from gantry_sb3.sim.config import LineConfig
-from gantry_sb3.wrappers.config import EnvConfig
+from gantry_sb3.config.env import EnvConfig
+from gantry_sb3.config.files import ConfigError, load_raw, validate_section
+from gantry_sb3.config.line import LineConfig
 
 # SB3 seeds numpy's legacy generator (0 .. 2**32-1) with the run's seed plus the agent's index.
 MAX_SEED = 2**31 - 1

@@ -42,48 +42,10 @@ With rules 1-10 on, every allowed action is one the simulator considers valid
 
 from __future__ import annotations
 
-from enum import IntEnum
-
 import numpy as np
-from pydantic import BaseModel, ConfigDict, field_validator
 
+from gantry_sb3.config.env import Restriction, RestrictionConfig
 from gantry_sb3.sim.line import EMPTY, FAILED, FINISHED, PROCESSING, WAIT, Line
-
-
-class Restriction(IntEnum):
-    LOAD_FULL_GRIPPER = 1
-    LOAD_EMPTY_STATION = 2
-    LOAD_UNFINISHED_MACHINE = 3
-    LOAD_AT_CONVEYOR_OUT = 4
-    LOAD_NEXT_STEP_OCCUPIED = 5
-    UNLOAD_EMPTY_GRIPPER = 6
-    UNLOAD_AT_CONVEYOR_IN = 7
-    UNLOAD_INTO_OCCUPIED = 8
-    UNLOAD_WRONG_STEP = 9
-    DRIVE_TO_OWN_STATION = 10
-    DRIVE_BEHIND_NEIGHBOUR = 11
-    LOAD_NEXT_STEP_OUTSIDE_AREA = 12
-    DRIVE_INTO_BLOCKED_NEIGHBOUR = 13
-
-
-DEFAULT_RESTRICTIONS: tuple[int, ...] = (*range(1, 12), 13)
-
-
-class RestrictionConfig(BaseModel):
-    """Which restrictions are on (rule numbers 1-13, see the module docstring)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    enabled: tuple[int, ...] = DEFAULT_RESTRICTIONS
-    prune_idle_wait: bool = True
-
-    @field_validator("enabled")
-    @classmethod
-    def _known_rules(cls, v: tuple[int, ...]) -> tuple[int, ...]:
-        unknown = [r for r in v if r not in Restriction._value2member_map_]
-        if unknown:
-            raise ValueError(f"unknown restriction(s) {unknown}; rules are numbered 1-13")
-        return tuple(sorted(set(v)))
 
 
 class LocalActions:

@@ -18,27 +18,8 @@ Drive penalty (``drive_penalty``), added on top:
 
 from __future__ import annotations
 
-from typing import Literal
-
-from pydantic import BaseModel, ConfigDict
-
+from gantry_sb3.config.env import RewardConfig
 from gantry_sb3.sim.line import Completion, Kind, RewardType
-
-
-class RewardConfig(BaseModel):
-    """Values of the reward function; see the module docstring."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    function: Literal["default", "graduated"] = "default"
-    deliver: float = 5.0
-    unload: float = 2.0
-    load: float = 1.0
-    blocking_wait: float = -3.0
-    invalid: float = 0.0
-    other: float = 0.0
-    drive_penalty: Literal["none", "consecutive", "every"] = "none"
-    drive_penalty_value: float = -1.0
 
 
 class RewardCalculator:

@@ -17,11 +17,11 @@ from typing import Any
 
 import numpy as np
 
-from gantry_sb3.presets import ConfigError
-from gantry_sb3.restrictions import ActionRules
+from gantry_sb3.config.files import ConfigError
 from gantry_sb3.sim import Controller, Line, LineConfig, LineStats
-from gantry_sb3.stats import Summary, summarize
+from gantry_sb3.sim.stats import Summary, summarize
 from gantry_sb3.wrappers import EnvConfig, ModelCoPlayer, global_observation, make_observation
+from gantry_sb3.wrappers.restrictions import ActionRules
 
 # Which algorithm saved a zip, from the module of its policy class.
 _POLICY_MODULES = {

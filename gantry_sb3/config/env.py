@@ -1,0 +1,84 @@
+"""How a line is presented to the agents: episode length, observation, penalty, rewards, rules.
+
+The rule numbers (:class:`Restriction`) and the reward values are documented where they are
+applied, in :mod:`gantry_sb3.wrappers.restrictions` and :mod:`gantry_sb3.wrappers.rewards`.
+"""
+
+from __future__ import annotations
+
+from enum import IntEnum
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, NonNegativeFloat, PositiveFloat, field_validator
+
+
+class Restriction(IntEnum):
+    LOAD_FULL_GRIPPER = 1
+    LOAD_EMPTY_STATION = 2
+    LOAD_UNFINISHED_MACHINE = 3
+    LOAD_AT_CONVEYOR_OUT = 4
+    LOAD_NEXT_STEP_OCCUPIED = 5
+    UNLOAD_EMPTY_GRIPPER = 6
+    UNLOAD_AT_CONVEYOR_IN = 7
+    UNLOAD_INTO_OCCUPIED = 8
+    UNLOAD_WRONG_STEP = 9
+    DRIVE_TO_OWN_STATION = 10
+    DRIVE_BEHIND_NEIGHBOUR = 11
+    LOAD_NEXT_STEP_OUTSIDE_AREA = 12
+    DRIVE_INTO_BLOCKED_NEIGHBOUR = 13
+
+
+DEFAULT_RESTRICTIONS: tuple[int, ...] = (*range(1, 12), 13)
+
+
+class RestrictionConfig(BaseModel):
+    """Which restrictions are on (rule numbers 1-13, see the module docstring)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    enabled: tuple[int, ...] = DEFAULT_RESTRICTIONS
+    prune_idle_wait: bool = True
+
+    @field_validator("enabled")
+    @classmethod
+    def _known_rules(cls, v: tuple[int, ...]) -> tuple[int, ...]:
+        unknown = [r for r in v if r not in Restriction._value2member_map_]
+        if unknown:
+            raise ValueError(f"unknown restriction(s) {unknown}; rules are numbered 1-13")
+        return tuple(sorted(set(v)))
+
+
+class RewardConfig(BaseModel):
+    """Values of the reward function; see the module docstring."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    function: Literal["default", "graduated"] = "default"
+    deliver: float = 5.0
+    unload: float = 2.0
+    load: float = 1.0
+    blocking_wait: float = -3.0
+    invalid: float = 0.0
+    other: float = 0.0
+    drive_penalty: Literal["none", "consecutive", "every"] = "none"
+    drive_penalty_value: float = -1.0
+
+
+class EnvConfig(BaseModel):
+    """How a line is presented to the agents.
+
+    ``observation``: ``local`` is the study's per-agent state, ``global`` the full line (ablation).
+    ``penalty``: P(s) of a restricted action (see :mod:`gantry_sb3.wrappers.restrictions`).
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    episode_minutes: PositiveFloat = 20.0
+    observation: Literal["local", "global"] = "local"
+    penalty: NonNegativeFloat = 100.0
+    rewards: RewardConfig = RewardConfig()
+    restrictions: RestrictionConfig = RestrictionConfig()
+
+    @property
+    def episode_seconds(self) -> float:
+        return self.episode_minutes * 60.0
