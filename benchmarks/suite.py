@@ -33,9 +33,9 @@ from typing import Any
 
 import yaml
 
+from gantry_sb3.cli.sweep import episodes_to_fraction
 from gantry_sb3.config.files import load_raw
 from gantry_sb3.learning.rundir import RunDirectory, read_metrics
-from gantry_sb3.sweep import episodes_to_fraction
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,4 @@
-"""The upper bound (gantry_sb3.bound, docs/bound.md): hand-computed terms, and that no
+"""The upper bound (gantry_sb3.sim.bound, docs/bound.md): hand-computed terms, and that no
 controller ever finishes more parts than it allows, in any episode."""
 
 from __future__ import annotations
@@ -11,9 +11,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from typer.testing import CliRunner
 
-from gantry_sb3 import bound as bound_module
-from gantry_sb3.bound import percent_of_bound, throughput_bound
-from gantry_sb3.cli import app
+from gantry_sb3.sim import bound as bound_module
+from gantry_sb3.cli.app import app
 from gantry_sb3.config.files import load_line_config, preset_names
 from gantry_sb3.learning.evaluation import MaskedRandom
 from gantry_sb3.sim import (
@@ -24,6 +23,7 @@ from gantry_sb3.sim import (
     LoaderConfig,
     RandomController,
 )
+from gantry_sb3.sim.bound import percent_of_bound, throughput_bound
 from gantry_sb3.sim.generator import generate_line
 from gantry_sb3.wrappers import EnvConfig
 

@@ -11,8 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from typer.testing import CliRunner
 
-from gantry_sb3.bound import throughput_bound
-from gantry_sb3.cli import app
+from gantry_sb3.cli.app import app
 from gantry_sb3.config.files import load_line_config, preset_names
 from gantry_sb3.config.run import load_run_config
 from gantry_sb3.learning.evaluation import MaskedRandom, run_episodes
@@ -25,6 +24,7 @@ from gantry_sb3.sim import (
     LoaderConfig,
     RandomController,
 )
+from gantry_sb3.sim.bound import throughput_bound
 from gantry_sb3.wrappers import EnvConfig
 
 runner = CliRunner()

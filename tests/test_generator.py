@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from typer.testing import CliRunner
 
-from gantry_sb3.cli import app
+from gantry_sb3.cli.app import app
 from gantry_sb3.config.run import load_run_config
 from gantry_sb3.sim import FifoController, Line, LineConfig
 from gantry_sb3.sim.generator import (

@@ -10,10 +10,7 @@ import pytest
 import typer
 from typer.testing import CliRunner
 
-from gantry_sb3.config.run import load_run_config
-from gantry_sb3.learning.rundir import RunDirectory
-from gantry_sb3.learning.trainer import Trainer
-from gantry_sb3.plots import (
+from gantry_sb3.cli.plots import (
     Which,
     delivery_intervals,
     load_training_run,
@@ -23,6 +20,9 @@ from gantry_sb3.plots import (
     run_labels,
     validate,
 )
+from gantry_sb3.config.run import load_run_config
+from gantry_sb3.learning.rundir import RunDirectory
+from gantry_sb3.learning.trainer import Trainer
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 

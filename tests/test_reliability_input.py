@@ -17,7 +17,7 @@ import pytest
 import yaml
 from typer.testing import CliRunner
 
-from gantry_sb3.cli import app
+from gantry_sb3.cli.app import app
 from gantry_sb3.config.files import ConfigError, load_line_config
 from gantry_sb3.config.line import MIN_ACTION_SECONDS
 from gantry_sb3.config.run import MAX_SEED, load_run_config
@@ -417,7 +417,7 @@ def test_line_serves_no_request_at_the_horizon() -> None:
     stats = line.run(Waiter(), until=6.0)  # waits end at 3 and 6
     assert stats.sim_time == 6.0 and stats.actions[0]["wait"] == 2  # before: 3 (one at t=6)
     done = line.pending_completion(0)
-    assert done is not None and done.kind.name == "WAIT" and done.duration == 3.0
+    assert done is not None and done.kind.name == "WAIT" and done.action_seconds == 3.0
     # The episode can go on: the request at 6 is served first, with the same report.
     assert line.next_request() == 0 and line.time == 6.0 and line.completion[0] == done
     assert line.pending_completion(0) is None

@@ -28,7 +28,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from typer.testing import CliRunner
 
 import gantry_sb3.presets
-from gantry_sb3.cli import app
+from gantry_sb3.cli.app import app
 from gantry_sb3.config.run import RunConfig, load_run_config
 from gantry_sb3.learning.recorder import EpisodeRecorder
 from gantry_sb3.learning.rundir import MetricsWriter, RunDirectory

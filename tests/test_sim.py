@@ -192,8 +192,8 @@ def run_checked(
         else:
             a, t0, valid, grip0, pos0 = pending.pop(i)
             assert c.action == a and c.kind == acts.kind(a) and c.valid == valid
-            assert c.duration > 0, c
-            assert c.duration == line.time - t0 and c.since_last_request == c.duration
+            assert c.action_seconds > 0, c
+            assert c.action_seconds == line.time - t0 and c.step_seconds == c.action_seconds
             assert (c.reward_type == RewardType.INVALID) == (not valid), c
             assert c.step == -1 or c.reward_type == RewardType.UNLOAD
             g, pos = line.gripper(i), line.loader_pos(i)
@@ -202,10 +202,10 @@ def run_checked(
                 if a < n:
                     dist = abs(line.cum[a] - line.cum[pos0])
                     want = max(cfg.drive_overhead + dist, cfg.idle_time)
-                    assert c.duration == pytest.approx(want)
+                    assert c.action_seconds == pytest.approx(want)
                 else:
                     want = cfg.load_time if a == acts.load else cfg.unload_time
-                    assert c.duration == pytest.approx(want) and not c.blocked
+                    assert c.action_seconds == pytest.approx(want) and not c.blocked
             elif a < n:
                 assert c.reward_type == RewardType.NONE and g == grip0
                 if pos != a:  # only the deadlock rule ends a drive before its target
@@ -213,9 +213,9 @@ def run_checked(
             elif a == acts.load:
                 assert c.reward_type == RewardType.LOAD and grip0 == -1
                 assert g == (0 if pos == 0 else line.station_step[pos] + 1)
-                assert c.duration == pytest.approx(cfg.load_time)
+                assert c.action_seconds == pytest.approx(cfg.load_time)
             elif a == acts.unload:
-                assert g == -1 and c.duration == pytest.approx(cfg.unload_time)
+                assert g == -1 and c.action_seconds == pytest.approx(cfg.unload_time)
                 if pos == n - 1:
                     assert c.reward_type == RewardType.DELIVER and grip0 == line.n_steps
                 else:
@@ -224,7 +224,7 @@ def run_checked(
                     assert line.machine[pos] != EMPTY or line.config.failures.enabled
             else:
                 assert c.reward_type in (RewardType.NONE, RewardType.WAIT_BLOCKING)
-                assert c.duration <= cfg.wait_timeout + 1e-9 and g == grip0 and pos == pos0
+                assert c.action_seconds <= cfg.wait_timeout + 1e-9 and g == grip0 and pos == pos0
         a = policy(line, i)
         valid = line.is_valid(i, a)
         assert valid == line.valid_actions(i)[a]
@@ -431,7 +431,7 @@ def test_drive_takes_the_sum_of_its_segments(config, loader, start, target, dura
         line.apply(i, line.actions.wait)
         i = line.next_request()
     c = line.completion[loader]
-    assert line.time == duration and c.duration == duration
+    assert line.time == duration and c.action_seconds == duration
     assert (c.kind, c.valid, c.blocked, c.reward_type) == (Kind.DRIVE, True, False, RewardType.NONE)
     assert line.loader_pos(loader) == target
     assert line.stats().actions[loader]["drive"] == 1
@@ -468,7 +468,7 @@ def test_single_loader_moves_one_workpiece_through_the_line(kw) -> None:
         assert (c.reward_type, c.step, line.gripper(0)) == (RewardType.UNLOAD, k, -1)
         assert line.machine[station] == PROCESSING
         c = do(line, acts.wait, at=(t := t + proc[k]))  # ends as the machine finishes
-        assert c.duration == pytest.approx(proc[k])
+        assert c.action_seconds == pytest.approx(proc[k])
         assert line.machine[station] == FINISHED
         c = do(line, acts.load, at=(t := t + lt))
         assert (c.reward_type, line.gripper(0), line.machine[station]) == (
@@ -504,7 +504,7 @@ def test_wait_is_cut_short_by_a_machine_finishing() -> None:
     do(line, B, at=7.75)
     c = do(line, line.actions.wait, at=16.5)
     assert c.kind == Kind.WAIT and c.reward_type == RewardType.NONE
-    assert c.duration == pytest.approx(16.5 - 7.75)  # the remaining processing time
+    assert c.action_seconds == pytest.approx(16.5 - 7.75)  # the remaining processing time
     assert line.machine[A] == FINISHED and line.ready_since[A] == 16.5
 
 
@@ -512,11 +512,11 @@ def test_wait_with_nothing_to_wake_it_ends_at_the_timeout() -> None:
     line = Line(one_loader(arrival_interval=1000.0), 0)
     request(line, 0, at=0.0)
     c = do(line, line.actions.wait, at=10.0)
-    assert c.duration == 10.0 == line.config.wait_timeout
+    assert c.action_seconds == 10.0 == line.config.wait_timeout
     assert (c.kind, c.valid, c.reward_type) == (Kind.WAIT, True, RewardType.NONE)
     line = Line(one_loader(arrival_interval=1000.0, wait_timeout=3.0), 0)
     request(line, 0)
-    assert do(line, line.actions.wait, at=3.0).duration == 3.0
+    assert do(line, line.actions.wait, at=3.0).action_seconds == 3.0
 
 
 def test_wait_is_ended_by_an_arrival_at_an_empty_conveyor() -> None:
@@ -525,7 +525,7 @@ def test_wait_is_ended_by_an_arrival_at_an_empty_conveyor() -> None:
     do(line, line.actions.load, at=2.5)
     assert line.ci_count == 0
     c = do(line, line.actions.wait, at=10.0)  # arrival at t = 10
-    assert c.duration == 7.5 and line.ci_count == 1
+    assert c.action_seconds == 7.5 and line.ci_count == 1
 
 
 @pytest.mark.parametrize("mode", ["any", "area"])
@@ -568,20 +568,20 @@ def test_blocked_loader_resumes_after_the_other_moves_away() -> None:
     line.apply(1, acts.wait)
     # Loader 0 reaches B at 2.75 and is blocked there; that ends loader 1's wait.
     c = request(line, 1, at=2.75)
-    assert c.kind == Kind.WAIT and c.duration == 2.75
+    assert c.kind == Kind.WAIT and c.action_seconds == 2.75
     assert c.reward_type == RewardType.WAIT_BLOCKING
     assert line.loader_blocked(0) and line.blocked_by(0) == 1 and line.is_blocking(1)
     assert line.loader_pos(0) == B and line.loader_kind(0) == Kind.DRIVE
     assert line.snapshot().loaders[0].blocked
     line.apply(1, acts.wait)
     c = request(line, 1, at=12.75)  # nothing changes: the wait times out
-    assert c.reward_type == RewardType.WAIT_BLOCKING and c.duration == 10.0
+    assert c.reward_type == RewardType.WAIT_BLOCKING and c.action_seconds == 10.0
     assert line.loader_blocked(0)
     line.apply(1, F)  # loader 1 moves away; loader 0 follows at once
     assert not line.loader_blocked(0)
     c = request(line, 0, at=12.75 + 1.75 + 1.25)  # B -> C -> D
     assert (c.kind, c.valid, c.blocked, c.reward_type) == (Kind.DRIVE, True, True, RewardType.NONE)
-    assert c.duration == 15.75 and line.loader_pos(0) == D
+    assert c.action_seconds == 15.75 and line.loader_pos(0) == D
     assert line.stats().blocked_time[0] == pytest.approx(10.0)
     line.apply(0, acts.wait)
     c = request(line, 1, at=12.75 + 4.25)  # C -> F undisturbed
@@ -618,10 +618,10 @@ def test_follower_released_when_the_leader_drives_on_through_a_planned_stop() ->
     request(line, 0, at=2.75)
     line.apply(0, acts.unload)  # a 2.5 s no-op
     c = request(line, 1, at=3.0)  # C -> B -> A without stopping
-    assert c.duration == 3.0 and not c.blocked
+    assert c.action_seconds == 3.0 and not c.blocked
     line.apply(1, acts.unload)
     c = request(line, 2, at=1.75 + 1.75)  # D -> C, blocked 1.25 .. 1.75, C -> B
-    assert c.duration == 3.5 and c.blocked and c.valid and line.loader_pos(2) == B
+    assert c.action_seconds == 3.5 and c.blocked and c.valid and line.loader_pos(2) == B
     assert line.stats().blocked_time == [0.0, 0.0, pytest.approx(0.5)]
 
 
@@ -637,7 +637,7 @@ def test_deadlock_rule_second_blocked_ends_its_drive() -> None:
     # Loader 0 reaches C at 4.5 and would be blocked second: its drive ends there.
     c = request(line, 0, at=4.5)
     assert (c.kind, c.valid, c.blocked, c.reward_type) == (Kind.DRIVE, True, True, RewardType.NONE)
-    assert c.duration == 4.5 and line.loader_pos(0) == C
+    assert c.action_seconds == 4.5 and line.loader_pos(0) == C
     assert not line.loader_blocked(0) and line.loader_blocked(1)
     line.apply(0, acts.wait)
     c = request(line, 0, at=14.5)  # loader 1 stays blocked: the way is still taken
@@ -645,13 +645,13 @@ def test_deadlock_rule_second_blocked_ends_its_drive() -> None:
     assert line.loader_blocked(1) and line.loader_kind(1) == Kind.DRIVE
     line.apply(0, CI)  # loader 0 gives way; loader 1 follows it station by station
     c = request(line, 0, at=14.5 + 4.5)
-    assert c.duration == 4.5 and not c.blocked
+    assert c.action_seconds == 4.5 and not c.blocked
     line.apply(0, acts.wait)
     # Loader 1: D -> C (14.5 .. 15.75), blocked until loader 0 passes B at 16.25,
     # C -> B (.. 18.0), B -> A (.. 19.25).
     c = request(line, 1, at=19.25)
     assert (c.kind, c.valid, c.blocked) == (Kind.DRIVE, True, True)
-    assert c.duration == 19.25 and line.loader_pos(1) == A
+    assert c.action_seconds == 19.25 and line.loader_pos(1) == A
     assert line.stats().blocked_time == [0.0, pytest.approx(14.5 + 0.5)]
 
 
@@ -664,7 +664,7 @@ def test_deadlock_rule_a_drive_that_cannot_move_takes_idle_time() -> None:
     line.apply(1, A)  # towards the loader blocked by it: blocked second, cannot move
     c = request(line, 1, at=line.config.idle_time)
     assert (c.kind, c.valid, c.blocked) == (Kind.DRIVE, True, True)
-    assert c.duration == 1.0 and line.loader_pos(1) == B
+    assert c.action_seconds == 1.0 and line.loader_pos(1) == B
     assert line.loader_blocked(0)
 
 
@@ -682,7 +682,7 @@ def test_same_instant_requests_are_served_left_to_right() -> None:
     request(line, 0, at=4.5)  # served first, although loader 1's event came first
     line.apply(0, B)
     c = request(line, 1, at=4.5)
-    assert not c.valid and c.reward_type == RewardType.INVALID and c.duration == 4.5
+    assert not c.valid and c.reward_type == RewardType.INVALID and c.action_seconds == 4.5
     # Loader 1 sees loader 0's decision applied.
     assert line.loader_kind(0) == Kind.DRIVE and line.loader_target(0) == B
     assert line.claim(0) == (B, B)
@@ -724,7 +724,7 @@ def _assert_noop(line: Line, i: int, action: int, duration: float) -> Completion
     c = request(line, i)
     after = line.stats()
     assert (c.valid, c.reward_type, c.step) == (False, RewardType.INVALID, -1)
-    assert c.duration == pytest.approx(duration)
+    assert c.action_seconds == pytest.approx(duration)
     assert line.machine == machines
     assert [line.gripper(j) for j in range(line.n_loaders)] == grippers
     assert line.loader_pos(i) == pos
@@ -833,7 +833,7 @@ def test_failed_machine_cannot_be_used_and_scraps_its_workpiece() -> None:
     _first_workpiece_into_a(line)
     assert line.machine[A] == PROCESSING
     c = do(line, acts.wait)  # fails at once (mtbf 1 µs): a passive change ends the wait
-    assert line.machine[A] == FAILED and 0 < c.duration < 1e-3
+    assert line.machine[A] == FAILED and 0 < c.action_seconds < 1e-3
     assert line.snapshot().machines[A - 1] == MachineState.FAILED
     assert not line.is_valid(0, acts.load)
     _assert_noop(line, 0, acts.load, cfg.load_time)  # a failed machine cannot be loaded
@@ -848,7 +848,7 @@ def test_failed_machine_cannot_be_used_and_scraps_its_workpiece() -> None:
         c = do(line, acts.wait)
         if line.machine[A] != FAILED:
             break
-    assert line.machine[A] == EMPTY and c.duration < cfg.wait_timeout
+    assert line.machine[A] == EMPTY and c.action_seconds < cfg.wait_timeout
     s = line.stats()
     assert (s.in_machines, s.destroyed, s.in_grippers) == (0, 1, 1)
     assert s.arrived == s.queued + s.in_machines + s.in_grippers + s.finished + s.destroyed

@@ -18,10 +18,7 @@ import yaml
 from typer.testing import CliRunner, Result
 
 from gantry_sb3 import cli
-from gantry_sb3.config.files import ConfigError, load_preset
-from gantry_sb3.config.run import load_run_config
-from gantry_sb3.learning.rundir import RunDirectory, read_metrics
-from gantry_sb3.sweep import (
+from gantry_sb3.cli.sweep import (
     EVALUATION_FILE,
     FAULT_ENV,
     SWEEP_FILE,
@@ -34,6 +31,9 @@ from gantry_sb3.sweep import (
     run_trial,
     sweep_command,
 )
+from gantry_sb3.config.files import ConfigError, load_preset
+from gantry_sb3.config.run import load_run_config
+from gantry_sb3.learning.rundir import RunDirectory, read_metrics
 
 needs_ray = pytest.mark.skipif(
     importlib.util.find_spec("ray") is None, reason="needs Ray Tune: pip install 'gantry-sb3[ray]'"

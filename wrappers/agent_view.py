@@ -100,7 +100,7 @@ class AgentView(gym.Env):
             obs = self._observe()
             t = line.time
             info = {
-                "duration": c.since_last_request,
+                "duration": c.step_seconds,
                 "sim_time": t,
                 "reward_type": _REWARD_NAMES[c.reward_type],
                 "valid": c.valid,

@@ -134,7 +134,7 @@ class GlobalView(gym.Env):
         info.update(
             reward_type=_REWARD_NAMES[c.reward_type],
             valid=c.valid,
-            loader_duration=c.since_last_request,
+            loader_duration=c.step_seconds,
         )
         return self._observe(), reward, False, False, self._mask_info(info)
 

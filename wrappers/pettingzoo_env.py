@@ -149,7 +149,7 @@ class GantryAECEnv(AECEnv):
             self.infos[name] = self._request_info(
                 j,
                 {
-                    "duration": c.since_last_request,
+                    "duration": c.step_seconds,
                     "reward_type": c.reward_type.name,
                     "valid": c.valid,
                 },

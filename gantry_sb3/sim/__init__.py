@@ -1,33 +1,42 @@
-"""The production-line simulator. Knows nothing of Gymnasium or Stable-Baselines3."""
+"""The production-line simulator behind the :class:`LineBackend` protocol.
+
+Knows nothing of Gymnasium, Stable-Baselines3 or torch.
+"""
 
 from gantry_sb3.config.line import FailureConfig, LineConfig, LoaderConfig
-from gantry_sb3.sim.controllers import FifoController, HeuristicController, RandomController
-from gantry_sb3.sim.line import (
+from gantry_sb3.sim.backend import (
     ActionSpace,
     Completion,
     Controller,
     Kind,
-    Line,
-    LineSnapshot,
+    LineBackend,
+    LineLayout,
     LineStats,
     MachineState,
     RewardType,
 )
+from gantry_sb3.sim.controllers import FifoController, HeuristicController, RandomController
+from gantry_sb3.sim.episode import Episode, run_episode
+from gantry_sb3.sim.line import Line, LineSnapshot
 
 __all__ = [
     "ActionSpace",
     "Completion",
     "Controller",
+    "Episode",
     "FailureConfig",
     "FifoController",
     "HeuristicController",
     "Kind",
     "Line",
+    "LineBackend",
     "LineConfig",
+    "LineLayout",
     "LineSnapshot",
     "LineStats",
     "LoaderConfig",
     "MachineState",
     "RandomController",
     "RewardType",
+    "run_episode",
 ]

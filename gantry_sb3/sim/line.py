@@ -42,88 +42,26 @@ from __future__ import annotations
 import heapq
 import math
 from collections import deque
-from dataclasses import dataclass, field
-from enum import IntEnum
-from typing import Protocol
+from dataclasses import dataclass
 
 import numpy as np
 
 from gantry_sb3.config.line import LineConfig
+from gantry_sb3.sim.backend import (
+    FIRST_REQUEST,
+    ActionSpace,
+    Completion,
+    Controller,
+    Kind,
+    LineStats,
+    MachineState,
+    RewardType,
+)
 
-
-class Kind(IntEnum):
-    """What a loader is doing. ``IDLE`` only while it is requesting a decision."""
-
-    IDLE = -1
-    DRIVE = 0
-    LOAD = 1
-    UNLOAD = 2
-    WAIT = 3
-
-
-class MachineState(IntEnum):
-    EMPTY = 0
-    PROCESSING = 1
-    FINISHED = 2
-    FAILED = 3
-
-
-class RewardType(IntEnum):
-    """What a completed action achieved; numbers are the reward calculator's business."""
-
-    NONE = 0
-    LOAD = 1  # correct load (Conveyor_In or a finished machine)
-    UNLOAD = 2  # correct unload into a machine of the workpiece's next step (see ``step``)
-    DELIVER = 3  # finished workpiece unloaded at Conveyor_Out
-    WAIT_BLOCKING = 4  # waited while a neighbour was blocked by this loader
-    INVALID = 5  # a no-op: the action was not possible in its state
-
-
-EMPTY, PROCESSING, FINISHED, FAILED = 0, 1, 2, 3
-IDLE, DRIVE, LOAD, UNLOAD, WAIT = -1, 0, 1, 2, 3
+# Module-level aliases of the enum members: a global lookup is cheaper than an enum attribute.
+EMPTY, PROCESSING, FINISHED, FAILED = MachineState
+IDLE, DRIVE, LOAD, UNLOAD, WAIT = Kind
 _EV_ARRIVAL, _EV_DONE, _EV_STOP, _EV_RELEASE, _EV_PROC, _EV_FAIL, _EV_REPAIR = range(7)
-
-
-@dataclass(frozen=True)
-class ActionSpace:
-    """Global action ids of a line with ``n_stations`` stations."""
-
-    n_stations: int
-
-    @property
-    def load(self) -> int:
-        return self.n_stations
-
-    @property
-    def unload(self) -> int:
-        return self.n_stations + 1
-
-    @property
-    def wait(self) -> int:
-        return self.n_stations + 2
-
-    @property
-    def n(self) -> int:
-        return self.n_stations + 3
-
-    def kind(self, action: int) -> Kind:
-        if 0 <= action < self.n_stations:
-            return Kind.DRIVE
-        return Kind(action - self.n_stations + 1)
-
-
-@dataclass(frozen=True)
-class Completion:
-    """Report of a loader's completed action, handed over with its next request."""
-
-    action: int  # global id, -1 before the first action of an episode
-    kind: Kind
-    duration: float  # simulated seconds the action took
-    blocked: bool  # the loader was blocked at some point during the action
-    reward_type: RewardType
-    step: int  # work step (0-based) of a correct unload, else -1
-    since_last_request: float  # seconds between this loader's previous request and this one
-    valid: bool
 
 
 def index_of(value: object, size: int, what: str) -> int:
@@ -149,7 +87,7 @@ def index_of(value: object, size: int, what: str) -> int:
     return value
 
 
-_FIRST = Completion(-1, Kind.IDLE, 0.0, False, RewardType.NONE, -1, 0.0, True)
+_FIRST = FIRST_REQUEST
 # Enum members by value: indexing a tuple is several times cheaper than calling the enum.
 _KIND_OF = (Kind.DRIVE, Kind.LOAD, Kind.UNLOAD, Kind.WAIT)
 _REWARD_OF = tuple(RewardType)
@@ -208,7 +146,7 @@ class _Loader:
         self.token = 0  # bumped on every new action so stale events are ignored
         self.pending = False
         self.last_request = 0.0
-        self.rtype = 0
+        self.rtype = RewardType.NONE
         self.rstep = -1
         self.valid = True
 
@@ -230,40 +168,6 @@ class LineSnapshot:
     machines: tuple[MachineState, ...]  # per work station (index 1..n-2 of the track)
     conveyor_in: int  # workpieces queued at Conveyor_In
     loaders: tuple[LoaderView, ...]
-
-
-@dataclass
-class LineStats:
-    """Statistics of one episode."""
-
-    sim_time: float
-    arrived: int
-    finished: int
-    destroyed: int
-    queued: int
-    in_machines: int
-    in_grippers: int
-    actions: list[dict[str, int]]  # per loader, count by kind
-    invalid: list[int]
-    blocked_time: list[float]
-    deliveries: list[float] = field(default_factory=list)
-
-    @property
-    def throughput_per_hour(self) -> float:
-        return self.finished * 3600.0 / self.sim_time if self.sim_time > 0 else 0.0
-
-    @property
-    def actions_per_hour(self) -> list[float]:
-        scale = 3600.0 / self.sim_time if self.sim_time > 0 else 0.0
-        return [sum(a.values()) * scale for a in self.actions]
-
-
-class Controller(Protocol):
-    """Decides for a requesting loader. ``reset`` is called at the start of every episode."""
-
-    def reset(self, line: Line) -> None: ...
-
-    def decide(self, line: Line, loader: int) -> int: ...
 
 
 class Line:
@@ -509,7 +413,7 @@ class Line:
         ld.t_start = now
         ld.valid = valid
         ld.was_blocked = False
-        ld.rtype = 0 if valid else 5
+        ld.rtype = RewardType.NONE if valid else RewardType.INVALID
         ld.rstep = -1
         ld.token += 1
         if action < n:
@@ -626,23 +530,23 @@ class Line:
                 ld.gripper = self.station_step[s] + 1
                 self.machine[s] = EMPTY
                 self._machine_wp[s] = -1
-            ld.rtype = 1
+            ld.rtype = RewardType.LOAD
         elif kind == UNLOAD and ld.valid:
             s = ld.pos
             if s == self.n_stations - 1:
                 self.finished += 1
                 self.deliveries.append(now)
-                ld.rtype = 3
+                ld.rtype = RewardType.DELIVER
             else:
                 self._machine_wp[s] = ld.grip_wp
                 self._start_processing(s)
-                ld.rtype = 2
+                ld.rtype = RewardType.UNLOAD
                 ld.rstep = self.station_step[s]
             ld.gripper = -1
             ld.grip_wp = -1
         elif kind == WAIT:
             if ld.blocking_wait or self.is_blocking(ld.index):
-                ld.rtype = 4
+                ld.rtype = RewardType.WAIT_BLOCKING
         elif kind == DRIVE:
             if ld.blocked:
                 self._unblock(ld, now)

@@ -144,7 +144,7 @@ def bound(
     """Upper bound on the parts any controller can finish in an episode; each term, see docs/bound.md."""
     import math
 
-    from gantry_sb3.bound import throughput_bound
+    from gantry_sb3.sim.bound import throughput_bound
 
     if not (math.isfinite(hours) and hours > 0):
         fail(f"--hours must be a positive finite number of hours, got {hours}")
@@ -549,7 +549,6 @@ def evaluate(
     json_out: JsonOpt = False,
 ) -> None:
     """Validate saved models greedily (masks applied) against FIFO, heuristic, random and the bound."""
-    from gantry_sb3.bound import throughput_bound
     from gantry_sb3.config.files import DEFAULT_PRESET
     from gantry_sb3.config.run import load_run_config, run_config_from_file
     from gantry_sb3.learning.evaluation import (
@@ -561,6 +560,7 @@ def evaluate(
     )
     from gantry_sb3.learning.rundir import RunDirectory
     from gantry_sb3.sim import FifoController, HeuristicController
+    from gantry_sb3.sim.bound import throughput_bound
 
     _check_hours(hours)
     _check_seed(seed)
@@ -675,8 +675,8 @@ def _save_evaluation(run: RunDirectory, model: str, out: dict[str, Any]) -> tupl
 
 def _register_optional_commands() -> None:
     # Defined in their own modules, which import this one lazily (no import cycle).
-    from gantry_sb3.plots import plot_command
-    from gantry_sb3.sweep import sweep_command
+    from gantry_sb3.cli.plots import plot_command
+    from gantry_sb3.cli.sweep import sweep_command
 
     app.command("plot", help="Write PNG figures of runs: training curve, deliveries, actions.")(
         plot_command

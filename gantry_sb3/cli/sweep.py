@@ -903,7 +903,7 @@ def sweep_command(
     out: Annotated[Path, typer.Option(help="parent directory of the sweep")] = Path("runs"),
 ) -> None:
     """Train and validate a grid of configs x seeds on Ray Tune; a table per grid point."""
-    from gantry_sb3.cli import fail  # here: cli.py imports this module
+    from gantry_sb3.cli.app import fail  # here: cli.py imports this module
 
     if importlib.util.find_spec("ray") is None:
         fail("the sweep command needs Ray Tune: pip install 'gantry-sb3[ray]'")

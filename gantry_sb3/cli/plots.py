@@ -394,7 +394,7 @@ def plot_command(
     seed: Annotated[int, typer.Option(help="seed of the validation episodes")] = 0,
 ) -> None:
     """Plot training throughput, time between deliveries and action frequencies of runs."""
-    from gantry_sb3.cli import fail  # here, not at the top: cli imports this module
+    from gantry_sb3.cli.app import fail  # here, not at the top: cli imports this module
 
     try:
         loaded = [load_training_run(p, n) for p, n in zip(runs, run_labels(runs), strict=True)]

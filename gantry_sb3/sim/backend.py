@@ -1,0 +1,243 @@
+"""What the layers above need of a line simulator: the :class:`LineBackend` protocol.
+
+The views, rules, observations, rewards and controllers see a line only through this protocol
+and the domain types beside it, so a second backend (an external digital twin, say) can stand
+in for the built-in event loop (:class:`~gantry_sb3.sim.line.Line`) without mimicking its
+internals. A backend serves one episode at a time:
+
+* ``reset(seed)`` starts an episode; every loader then requests a decision at time 0;
+* ``next_request(until)`` advances to the next request and returns the requesting loader, or
+  -1 when no request comes before ``until`` (the horizon);
+* ``apply(loader, action)`` starts the requesting loader's action (a global action id);
+* ``completion[loader]`` reports what the loader's previous action achieved, at its request;
+* ``stats()`` summarises the episode so far.
+
+Action ids are global: ``0 .. n-1`` drive to that station, ``n`` load, ``n+1`` unload, ``n+2``
+wait (:class:`ActionSpace`). The read API is the state a loader's controller may look at.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from enum import IntEnum
+from typing import Protocol
+
+from gantry_sb3.config.line import LineConfig
+
+
+class Kind(IntEnum):
+    """What a loader is doing. ``IDLE`` only while it is requesting a decision."""
+
+    IDLE = -1
+    DRIVE = 0
+    LOAD = 1
+    UNLOAD = 2
+    WAIT = 3
+
+
+class MachineState(IntEnum):
+    EMPTY = 0
+    PROCESSING = 1
+    FINISHED = 2
+    FAILED = 3
+
+
+class RewardType(IntEnum):
+    """What a completed action achieved; numbers are the reward calculator's business."""
+
+    NONE = 0
+    LOAD = 1  # correct load (Conveyor_In or a finished machine)
+    UNLOAD = 2  # correct unload into a machine of the workpiece's next step (see ``step``)
+    DELIVER = 3  # finished workpiece unloaded at Conveyor_Out
+    WAIT_BLOCKING = 4  # waited while a neighbour was blocked by this loader
+    INVALID = 5  # a no-op: the action was not possible in its state
+
+
+@dataclass(frozen=True)
+class ActionSpace:
+    """Global action ids of a line with ``n_stations`` stations."""
+
+    n_stations: int
+
+    @property
+    def load(self) -> int:
+        return self.n_stations
+
+    @property
+    def unload(self) -> int:
+        return self.n_stations + 1
+
+    @property
+    def wait(self) -> int:
+        return self.n_stations + 2
+
+    @property
+    def n(self) -> int:
+        return self.n_stations + 3
+
+    def kind(self, action: int) -> Kind:
+        if 0 <= action < self.n_stations:
+            return Kind.DRIVE
+        return Kind(action - self.n_stations + 1)
+
+
+@dataclass(frozen=True)
+class Completion:
+    """Report of a loader's completed action, handed over with its next request.
+
+    ``action_seconds`` is how long the action itself ran; ``step_seconds`` the time between the
+    loader's previous request and this one, the length of its decision step (the two differ
+    only at the first request of an episode).
+    """
+
+    action: int  # global id, -1 before the first action of an episode
+    kind: Kind
+    action_seconds: float
+    blocked: bool  # the loader was blocked at some point during the action
+    reward_type: RewardType
+    step: int  # work step (0-based) of a correct unload, else -1
+    step_seconds: float
+    valid: bool
+
+
+FIRST_REQUEST = Completion(-1, Kind.IDLE, 0.0, False, RewardType.NONE, -1, 0.0, True)
+
+
+@dataclass
+class LineStats:
+    """Statistics of one episode."""
+
+    sim_time: float
+    arrived: int
+    finished: int
+    destroyed: int
+    queued: int
+    in_machines: int
+    in_grippers: int
+    actions: list[dict[str, int]]  # per loader, count by kind
+    invalid: list[int]
+    blocked_time: list[float]
+    deliveries: list[float] = field(default_factory=list)
+
+    @property
+    def throughput_per_hour(self) -> float:
+        return self.finished * 3600.0 / self.sim_time if self.sim_time > 0 else 0.0
+
+    @property
+    def actions_per_hour(self) -> list[float]:
+        scale = 3600.0 / self.sim_time if self.sim_time > 0 else 0.0
+        return [sum(a.values()) * scale for a in self.actions]
+
+
+class LineLayout:
+    """The fixed shape of a line: stations, work steps, work areas, travel times, actions.
+
+    Stations are ``0 .. n-1`` along the track: 0 is Conveyor_In, ``n-1`` Conveyor_Out, the ones
+    between are machines of the work steps. Derived once from a :class:`LineConfig`.
+    """
+
+    def __init__(self, config: LineConfig) -> None:
+        self.config = config
+        self.station_names: list[str] = config.station_names
+        self.n_stations = n = len(self.station_names)
+        self.station_step: list[int] = config.station_steps  # -1 for the conveyors
+        self.n_steps: int = config.steps
+        self.step_stations: list[list[int]] = [
+            [s for s in range(n) if self.station_step[s] == k] for k in range(config.steps)
+        ]
+        self.areas: list[tuple[int, int]] = config.areas  # first and last station, inclusive
+        self.n_loaders = len(self.areas)
+        self.actions = ActionSpace(n)
+        self.failures = config.failures.enabled  # machines can fail
+        # Travel time from Conveyor_In to each station: a drive takes the difference.
+        self.position: list[float] = [0.0]
+        for t in config.segment_times:
+            self.position.append(self.position[-1] + t)
+
+    def travel_time(self, a: int, b: int) -> float:
+        """Driving time between stations a and b, without the drive overhead."""
+        return abs(self.position[b] - self.position[a])
+
+
+class LineBackend(Protocol):
+    """A line simulator serving one episode at a time (see the module docstring).
+
+    Sequences are indexed by station (``machine``, ``ready_since``, ``expected_finish``) or by
+    loader (``completion``); read them, never write them.
+    """
+
+    layout: LineLayout
+    # the layout's most used parts, read on every decision
+    n_loaders: int
+    n_stations: int
+    n_steps: int
+    station_names: list[str]
+    station_step: list[int]
+    step_stations: list[list[int]]
+    areas: list[tuple[int, int]]
+    actions: ActionSpace
+
+    # ---- episode
+    def reset(self, seed: int | None = None) -> None: ...
+    def next_request(self, until: float) -> int: ...
+    def apply(self, loader: int, action: int) -> None: ...
+    def stats(self) -> LineStats: ...
+    def pending_completion(self, i: int) -> Completion | None:
+        """At the horizon: loader i's action that completed exactly there (its request unserved)."""
+        ...
+
+    # ---- read API
+    @property
+    def time(self) -> float: ...
+    @property
+    def finished(self) -> int: ...
+    @property
+    def machine(self) -> Sequence[int]:
+        """:class:`MachineState` per station (EMPTY for the conveyors)."""
+        ...
+    @property
+    def ci_count(self) -> int:
+        """Workpieces queued at Conveyor_In."""
+        ...
+    @property
+    def ready_since(self) -> Sequence[float]:
+        """Since when a station's workpiece waits for pick-up (Conveyor_In: its queue head)."""
+        ...
+    @property
+    def expected_finish(self) -> Sequence[float]:
+        """Planned end of a processing machine's work (failures aside)."""
+        ...
+    @property
+    def completion(self) -> Sequence[Completion]: ...
+
+    def loader_pos(self, i: int) -> int:
+        """Station loader i stands at, or departed from in its current drive."""
+        ...
+    def loader_kind(self, i: int) -> int: ...
+    def loader_target(self, i: int) -> int: ...
+    def loader_blocked(self, i: int) -> bool: ...
+    def blocked_by(self, i: int) -> int:
+        """The neighbour loader i is blocked by, or -1."""
+        ...
+    def is_blocking(self, i: int) -> bool:
+        """Whether a neighbour of loader i is blocked by it."""
+        ...
+    def gripper(self, i: int) -> int:
+        """Next work step of the held workpiece; ``n_steps`` = finished; -1 empty."""
+        ...
+    def occupied(self, i: int) -> tuple[int, int]:
+        """Stations loader i occupies or will pass until its current motion stops."""
+        ...
+    def travel_time(self, a: int, b: int) -> float: ...
+    def is_valid(self, i: int, action: int) -> bool:
+        """Whether ``action`` would do what it says for loader i now (else it is a no-op)."""
+        ...
+
+
+class Controller(Protocol):
+    """Decides for a requesting loader. ``reset`` is called at the start of every episode."""
+
+    def reset(self, line: LineBackend) -> None: ...
+
+    def decide(self, line: LineBackend, loader: int) -> int: ...
