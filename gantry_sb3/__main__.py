@@ -1,3 +1,3 @@
-from gantry_sb3.cli import main
+from gantry_sb3.cli.app import main
 
 main()
