@@ -17,6 +17,7 @@ from gantry_sb3.sim.backend import (
 )
 from gantry_sb3.sim.controllers import FifoController, HeuristicController, RandomController
 from gantry_sb3.sim.episode import Episode, run_episode
+from gantry_sb3.sim.factory import make_line
 from gantry_sb3.sim.line import Line, LineSnapshot
 
 __all__ = [
@@ -38,5 +39,6 @@ __all__ = [
     "MachineState",
     "RandomController",
     "RewardType",
+    "make_line",
     "run_episode",
 ]
