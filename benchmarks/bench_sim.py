@@ -1,8 +1,9 @@
 """Speed and FIFO throughput of the line simulator.
 
 Runs the FIFO controller on the study's 3x2 two-loader line (one process, one core) and
-reports decisions per second (target: >= 100,000; measured on the process's CPU time, which
-a busy machine does not distort, and on wall time), parts per hour, and the machine it ran on. A deterministic line gives the same result in every episode; use
+reports decisions per second (target: >= 200,000; measured on the process's CPU time, which
+a busy machine distorts less than wall time, and on wall time), parts per hour, the machine it
+ran on and its load. A deterministic line gives the same result in every episode; use
 ``--arrival-interval 8 12`` or ``--processing-spread 2`` to see the spread over episodes.
 
     python benchmarks/bench_sim.py                      # both layouts, 100 episodes of 2 h
@@ -19,7 +20,14 @@ import statistics
 import sys
 import time
 
-from gantry_sb3.sim import FailureConfig, FifoController, Line, LineConfig, LoaderConfig
+from gantry_sb3.sim import (
+    FailureConfig,
+    FifoController,
+    LineConfig,
+    LoaderConfig,
+    make_line,
+    run_episode,
+)
 
 LAYOUTS = {
     # The study's exp. 2: loader 1 Conveyor_In..Station_D, loader 2 Station_C..Conveyor_Out.
@@ -56,7 +64,7 @@ def pin_to_one_core() -> str:
 
 def bench(layout: str, args: argparse.Namespace) -> dict:
     cfg = make_config(layout, args)
-    line = Line(cfg, args.seed)
+    line = make_line(cfg, args.seed)
     fifo = FifoController()
     until = args.hours * 3600.0
     throughputs: list[float] = []
@@ -65,7 +73,7 @@ def bench(layout: str, args: argparse.Namespace) -> dict:
     for ep in range(args.episodes):
         line.reset(args.seed + ep)
         t0, c0 = time.perf_counter(), time.process_time()
-        stats = line.run(fifo, until)
+        stats = run_episode(line, fifo, until)
         wall += time.perf_counter() - t0
         cpu += time.process_time() - c0
         decisions += sum(sum(a.values()) for a in stats.actions)
@@ -99,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--processing-spread", type=float, default=0.0, help="uniform +- spread (s)")
     p.add_argument("--failures", action="store_true", help="machine failures (exp. 5 values)")
     p.add_argument("--no-pin", action="store_true", help="do not pin the process to one CPU")
-    p.add_argument("--target", type=float, default=100_000.0, help="decisions/s to reach")
+    p.add_argument("--target", type=float, default=200_000.0, help="decisions/s to reach")
     args = p.parse_args(argv)
 
     pinned = "not pinned" if args.no_pin else pin_to_one_core()

@@ -22,18 +22,24 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pydantic import ValidationError
 
+from gantry_sb3.config.files import load_line_config
 from gantry_sb3.sim import (
     Completion,
     FailureConfig,
     FifoController,
+    HeuristicController,
     Kind,
     Line,
+    LineBackend,
     LineConfig,
     LoaderConfig,
     MachineState,
     RandomController,
     RewardType,
+    make_line,
+    run_episode,
 )
+from gantry_sb3.sim.backend import FIRST_REQUEST
 from gantry_sb3.sim.line import EMPTY, FAILED, FINISHED, PROCESSING
 
 CI, A, B, C, D, E, F, OUT = range(8)  # stations of the default 3x2 line
@@ -96,11 +102,11 @@ def physical_position(line: Line, i: int) -> float:
     this reconstructs the continuous position from the motion state.
     """
     ld = line._loaders[i]
-    cum = line.cum
+    position = line.layout.position
     if not ld.moving or line.time <= ld.t_dep:
-        return cum[ld.pos]
-    dist = abs(cum[ld.stop] - cum[ld.pos])
-    return cum[ld.pos] + ld.dir * min(line.time - ld.t_dep, dist)
+        return position[ld.pos]
+    dist = line.travel_time(ld.pos, ld.stop)
+    return position[ld.pos] + ld.dir * min(line.time - ld.t_dep, dist)
 
 
 def check_state(line: Line, last_time: float) -> float:
@@ -112,7 +118,7 @@ def check_state(line: Line, last_time: float) -> float:
     assert s.in_machines == sum(m != EMPTY for m in line.machine)
     assert line.machine[0] == EMPTY and line.machine[-1] == EMPTY
     assert 0 <= s.queued <= line.config.conveyor_in_capacity
-    claims = [line.claim(i) for i in range(line.n_loaders)]
+    claims = [line.occupied(i) for i in range(line.n_loaders)]
     for i, (lo, hi) in enumerate(claims):
         area_lo, area_hi = line.areas[i]
         assert area_lo <= lo <= hi <= area_hi, f"t={t}: claim {claims[i]} of loader {i}"
@@ -133,7 +139,7 @@ def check_settled(line: Line) -> None:
         if line.loader_blocked(i):
             j = line.blocked_by(i)
             assert j in (i - 1, i + 1)
-            lo, hi = line.claim(j)
+            lo, hi = line.occupied(j)
             front = line.loader_pos(i) + (j - i)
             assert lo <= front <= hi, (
                 f"t={line.time}: loader {i} blocked by {j}, but station {front} is free ({lo, hi})"
@@ -200,8 +206,7 @@ def run_checked(
             if not valid:
                 assert g == grip0 and pos == pos0
                 if a < n:
-                    dist = abs(line.cum[a] - line.cum[pos0])
-                    want = max(cfg.drive_overhead + dist, cfg.idle_time)
+                    want = max(cfg.drive_overhead + line.travel_time(pos0, a), cfg.idle_time)
                     assert c.action_seconds == pytest.approx(want)
                 else:
                     want = cfg.load_time if a == acts.load else cfg.unload_time
@@ -227,13 +232,11 @@ def run_checked(
                 assert c.action_seconds <= cfg.wait_timeout + 1e-9 and g == grip0 and pos == pos0
         a = policy(line, i)
         valid = line.is_valid(i, a)
-        assert valid == line.valid_actions(i)[a]
         ep.trajectory.append((line.time, i, c, a))
         pending[i] = (a, line.time, valid, line.gripper(i), line.loader_pos(i))
         invalid[i] += not valid
         kinds[i][int(acts.kind(a))] += 1
         line.apply(i, a)
-        line.snapshot()
         state["t"] = check_state(line, state["t"])
         ep.decisions += 1
         assert ep.decisions <= bound, "no end in sight: livelock?"
@@ -255,6 +258,7 @@ def make_policy(mode: str, prefix: list[int], seed: int) -> Policy:
     rng = np.random.default_rng(seed)
     fifo = FifoController()
     k = [0]
+    fifo_lines: list[LineBackend] = []  # the line the FIFO controller was reset for
 
     def draw() -> int:
         k[0] += 1
@@ -268,6 +272,9 @@ def make_policy(mode: str, prefix: list[int], seed: int) -> Policy:
             return valid[draw() % len(valid)]
         if mode == "mix" and draw() % 10 < 3:
             return draw() % line.actions.n
+        if not fifo_lines or fifo_lines[0] is not line:
+            fifo.reset(line)
+            fifo_lines[:] = [line]
         return fifo.decide(line, i)
 
     return policy
@@ -376,7 +383,7 @@ def test_identical_seeds_and_decisions_give_identical_runs(scenario) -> None:
     # The same line object after reset(seed), following a run with another seed.
     line = second.line
     line.reset(seed + 1)
-    line.run(RandomController(seed), until / 2)
+    run_episode(line, RandomController(seed), until / 2)
     line.reset(seed)
     trajectory = []
     for _t, i, _c, a in first.trajectory:
@@ -392,7 +399,7 @@ def test_identical_seeds_and_decisions_give_identical_runs(scenario) -> None:
 @given(line_configs(), st.integers(0, 2**32 - 1))
 def test_random_controller_never_crashes(config: LineConfig, seed: int) -> None:
     line = Line(config, seed)
-    s = line.run(RandomController(seed), 1800.0)
+    s = run_episode(line, RandomController(seed), 1800.0)
     assert s.sim_time == 1800.0 and s.invalid == [0] * line.n_loaders
     assert s.arrived == s.queued + s.in_machines + s.in_grippers + s.finished + s.destroyed
 
@@ -403,7 +410,9 @@ def test_default_config_layout() -> None:
     assert line.station_names == [
         "Conveyor_In", *(f"Station_{x}" for x in "ABCDEF"), "Conveyor_Out",
     ]  # fmt: skip
-    assert line.cum == [0.0, 1.5, 2.75, 4.5, 5.75, 7.5, 8.75, 10.75]
+    assert line.layout.position == [0.0, 1.5, 2.75, 4.5, 5.75, 7.5, 8.75, 10.75]
+    assert line.travel_time(CI, D) == line.travel_time(D, CI) == 5.75
+    assert line.travel_time(B, B) == 0.0
     assert line.areas == [(CI, D), (C, OUT)]
     assert line.config.start_stations == [CI, C]
     assert line.actions.load == 8 and line.actions.unload == 9 and line.actions.wait == 10
@@ -462,7 +471,7 @@ def test_single_loader_moves_one_workpiece_through_the_line(kw) -> None:
     c = do(line, acts.load, at=(t := t + lt))
     assert (c.reward_type, c.step, line.gripper(0)) == (RewardType.LOAD, -1, 0)
     for k, station in enumerate((A, C, E)):  # first machine of every step
-        c = do(line, station, at=(t := t + oh + line.cum[station] - line.cum[line.loader_pos(0)]))
+        c = do(line, station, at=(t := t + oh + line.travel_time(line.loader_pos(0), station)))
         assert c.reward_type == RewardType.NONE
         c = do(line, acts.unload, at=(t := t + ut))
         assert (c.reward_type, c.step, line.gripper(0)) == (RewardType.UNLOAD, k, -1)
@@ -474,10 +483,10 @@ def test_single_loader_moves_one_workpiece_through_the_line(kw) -> None:
         assert (c.reward_type, line.gripper(0), line.machine[station]) == (
             RewardType.LOAD, k + 1, EMPTY,
         )  # fmt: skip
-    c = do(line, OUT, at=(t := t + oh + line.cum[OUT] - line.cum[E]))
+    c = do(line, OUT, at=(t := t + oh + line.travel_time(E, OUT)))
     c = do(line, acts.unload, at=(t := t + ut))
     assert c.reward_type == RewardType.DELIVER and line.gripper(0) == -1
-    expected = 4 * (lt + ut) + 4 * oh + line.cum[OUT] + sum(proc)
+    expected = 4 * (lt + ut) + 4 * oh + line.travel_time(CI, OUT) + sum(proc)
     assert t == pytest.approx(expected)
     s = line.stats()
     assert line.finished == s.finished == 1
@@ -563,7 +572,7 @@ def test_blocked_loader_resumes_after_the_other_moves_away() -> None:
     acts = line.actions
     request(line, 0, at=0.0)
     line.apply(0, D)  # planned up to B, in front of loader 1
-    assert line.claim(0) == (A, B)
+    assert line.occupied(0) == (A, B)
     request(line, 1, at=0.0)
     line.apply(1, acts.wait)
     # Loader 0 reaches B at 2.75 and is blocked there; that ends loader 1's wait.
@@ -572,7 +581,6 @@ def test_blocked_loader_resumes_after_the_other_moves_away() -> None:
     assert c.reward_type == RewardType.WAIT_BLOCKING
     assert line.loader_blocked(0) and line.blocked_by(0) == 1 and line.is_blocking(1)
     assert line.loader_pos(0) == B and line.loader_kind(0) == Kind.DRIVE
-    assert line.snapshot().loaders[0].blocked
     line.apply(1, acts.wait)
     c = request(line, 1, at=12.75)  # nothing changes: the wait times out
     assert c.reward_type == RewardType.WAIT_BLOCKING and c.action_seconds == 10.0
@@ -604,17 +612,17 @@ def test_follower_released_when_the_leader_drives_on_through_a_planned_stop() ->
     acts = line.actions
     request(line, 0, at=0.0)
     line.apply(0, CI)  # B -> CI, passes A at 1.25, arrives at 2.75
-    assert line.claim(0) == (CI, A)
+    assert line.occupied(0) == (CI, A)
     request(line, 1, at=0.0)
-    line.apply(1, A)  # A is claimed: planned up to B (1.75), then on to A
-    assert line.claim(1) == (B, B)
+    line.apply(1, A)  # A is occupied: planned up to B (1.75), then on to A
+    assert line.occupied(1) == (B, B)
     request(line, 2, at=0.0)
-    line.apply(2, B)  # B is claimed: planned up to C (1.25), blocked there
-    assert line.claim(2) == (C, C)
+    line.apply(2, B)  # B is occupied: planned up to C (1.25), blocked there
+    assert line.occupied(2) == (C, C)
     assert line.next_request(1.5) == -1 and line.loader_blocked(2)
     # 1.75: loader 1 reaches B and drives on to A at once; B is free for loader 2.
     assert line.next_request(1.75) == -1
-    assert not line.loader_blocked(2) and line.claim(2) == (B, B)
+    assert not line.loader_blocked(2) and line.occupied(2) == (B, B)
     request(line, 0, at=2.75)
     line.apply(0, acts.unload)  # a 2.5 s no-op
     c = request(line, 1, at=3.0)  # C -> B -> A without stopping
@@ -630,7 +638,7 @@ def test_deadlock_rule_second_blocked_ends_its_drive() -> None:
     acts = line.actions
     request(line, 0, at=0.0)
     line.apply(0, E)  # towards loader 1: planned up to C
-    assert line.claim(0) == (A, C)
+    assert line.occupied(0) == (A, C)
     request(line, 1, at=0.0)
     line.apply(1, A)  # towards loader 0: cannot move at all, blocked first
     assert line.loader_blocked(1) and line.blocked_by(1) == 0
@@ -685,8 +693,7 @@ def test_same_instant_requests_are_served_left_to_right() -> None:
     assert not c.valid and c.reward_type == RewardType.INVALID and c.action_seconds == 4.5
     # Loader 1 sees loader 0's decision applied.
     assert line.loader_kind(0) == Kind.DRIVE and line.loader_target(0) == B
-    assert line.claim(0) == (B, B)
-    assert line.snapshot().loaders[0].kind == Kind.DRIVE
+    assert line.occupied(0) == (B, B)
     assert line.is_valid(1, n + 2)
 
 
@@ -798,7 +805,7 @@ def test_drive_outside_the_work_area_is_a_no_op_of_the_drive_length() -> None:
     line.apply(1, line.actions.wait)
     c = request(line, 0, at=0.25 + 10.75)
     assert (c.valid, c.kind, c.reward_type) == (False, Kind.DRIVE, RewardType.INVALID)
-    assert line.loader_pos(0) == CI and line.claim(0) == (CI, CI)
+    assert line.loader_pos(0) == CI and line.occupied(0) == (CI, CI)
     assert line.stats().invalid == [1, 2]
 
 
@@ -834,7 +841,7 @@ def test_failed_machine_cannot_be_used_and_scraps_its_workpiece() -> None:
     assert line.machine[A] == PROCESSING
     c = do(line, acts.wait)  # fails at once (mtbf 1 µs): a passive change ends the wait
     assert line.machine[A] == FAILED and 0 < c.action_seconds < 1e-3
-    assert line.snapshot().machines[A - 1] == MachineState.FAILED
+    assert line.machine[A] is MachineState.FAILED
     assert not line.is_valid(0, acts.load)
     _assert_noop(line, 0, acts.load, cfg.load_time)  # a failed machine cannot be loaded
     do(line, CI)
@@ -886,7 +893,7 @@ def test_conveyor_in_capacity_pauses_the_source() -> None:
         do(line, acts.wait)
     assert line.stats().arrived == 5
     line = Line(one_loader(conveyor_in_capacity=2, arrival_interval=(8.0, 12.0)), 5)
-    stats = line.run(_Waiter(), 500.0)
+    stats = run_episode(line, _Waiter(), 500.0)
     assert (stats.arrived, stats.queued) == (2, 2)
 
 
@@ -914,7 +921,7 @@ def test_wait_blocking_reward() -> None:
 
 def test_processing_spread_and_uniform_arrivals_vary_with_the_seed() -> None:
     cfg = all_stations(processing_spread=3.0, arrival_interval=(8.0, 12.0))
-    runs = [Line(cfg, seed).run(FifoController(), 3600.0) for seed in (0, 0, 1)]
+    runs = [run_episode(make_line(cfg, seed), FifoController(), 3600.0) for seed in (0, 0, 1)]
     assert runs[0] == runs[1]
     assert runs[0].deliveries != runs[2].deliveries
 
@@ -923,7 +930,7 @@ def test_processing_spread_and_uniform_arrivals_vary_with_the_seed() -> None:
 @pytest.mark.parametrize("config", [restricted(), all_stations()], ids=["restricted", "all"])
 def test_fifo_throughput(config: LineConfig) -> None:
     line = Line(config, 0)
-    s = line.run(FifoController(), 7200.0)
+    s = run_episode(line, FifoController(), 7200.0)
     assert s.throughput_per_hour > 100.0
     assert s.invalid == [0, 0]
     assert s.arrived == s.queued + s.in_machines + s.in_grippers + s.finished + s.destroyed
@@ -940,8 +947,116 @@ def test_fifo_throughput(config: LineConfig) -> None:
 )
 def test_random_controller_runs(config: LineConfig) -> None:
     for seed in range(3):
-        s = Line(config, seed).run(RandomController(seed), 7200.0)
+        s = run_episode(make_line(config, seed), RandomController(seed), 7200.0)
         assert s.sim_time == 7200.0 and sum(s.invalid) == 0
+
+
+# ============================================================================ the backend protocol
+def _protocol_members(protocol: type) -> set[str]:
+    """The public names a Protocol declares (attributes, properties, methods)."""
+    names: set[str] = set()
+    for klass in protocol.__mro__[:-1]:
+        if klass.__module__ == "typing":
+            continue
+        names |= {n for n in getattr(klass, "__annotations__", {}) if not n.startswith("_")}
+        names |= {n for n in vars(klass) if not n.startswith("_")}
+    return names
+
+
+BACKEND_MEMBERS = _protocol_members(LineBackend)
+
+
+class ProtocolOnly:
+    """A line seen only through :class:`LineBackend`: anything else raises AttributeError."""
+
+    def __init__(self, line: Line) -> None:
+        self._line = line
+
+    def __getattr__(self, name: str) -> object:
+        if name not in BACKEND_MEMBERS:
+            raise AttributeError(f"{name!r} is not part of LineBackend")
+        return getattr(self._line, name)
+
+
+def test_protocol_members_are_what_the_layers_above_read() -> None:
+    assert {"reset", "next_request", "apply", "stats", "completion", "occupied"} <= BACKEND_MEMBERS
+    assert {"ready_since", "expected_finish", "travel_time", "layout"} <= BACKEND_MEMBERS
+    for motion_internal in ("cum", "claim", "finish_at", "ci_head_since", "snapshot"):
+        assert motion_internal not in BACKEND_MEMBERS
+        assert not hasattr(Line(), motion_internal)
+    line = Line()
+    missing = [name for name in BACKEND_MEMBERS if not hasattr(line, name)]
+    assert missing == []
+
+
+@pytest.mark.parametrize(
+    "config",
+    [
+        restricted(),
+        all_stations(failures=FailureConfig(enabled=True, mtbf=60.0, mttr=10.0)),
+        LineConfig.model_validate(
+            {
+                **load_line_config("three-loaders-4x2").model_dump(),
+                "processing_spread": 2.0,
+                "arrival_interval": (8.0, 12.0),
+                "wait_wakes_on": "area",
+            }
+        ),
+    ],
+    ids=["restricted", "all-failures", "three-loaders"],
+)
+@pytest.mark.parametrize(
+    "make_controller",
+    [FifoController, HeuristicController, lambda: RandomController(4)],
+    ids=["fifo", "heuristic", "random"],
+)
+def test_controllers_use_only_the_protocol(config: LineConfig, make_controller) -> None:
+    """Every controller runs on a line that shows nothing but the protocol, with the same result."""
+    direct = run_episode(make_line(config, 4), make_controller(), 1800.0)
+    seen = run_episode(ProtocolOnly(make_line(config, 4)), make_controller(), 1800.0)  # type: ignore[arg-type]
+    assert seen == direct and direct.arrived > 0
+
+
+def test_make_line_builds_a_reset_line_of_the_config() -> None:
+    cfg = all_stations(processing_spread=3.0, arrival_interval=(8.0, 12.0))
+    line = make_line(cfg, 7)
+    assert (line.time, line.n_loaders, line.station_names) == (0.0, 2, cfg.station_names)
+    assert line.completion == [FIRST_REQUEST, FIRST_REQUEST]
+    assert run_episode(line, FifoController(), 1800.0) == Line(cfg, 7).run(FifoController(), 1800.0)
+    line.reset()  # the seed it was made with
+    assert run_episode(line, FifoController(), 1800.0) == Line(cfg, 7).run(FifoController(), 1800.0)
+
+
+def test_ready_since_and_expected_finish() -> None:
+    """ready_since[0] is when Conveyor_In's head workpiece became the head; a machine's entry is
+    when it finished; expected_finish is the planned end of processing."""
+    line = Line(one_loader(processing_times=[7.0, 10.0, 10.0]), 0)  # arrivals at 0, 10, 20, ...
+    acts = line.actions
+    request(line, 0, at=0.0)
+    assert line.ci_count == 1 and line.ready_since[0] == 0.0
+    do(line, acts.load, at=2.5)  # the queue is empty: its head changes at the next arrival
+    do(line, A, at=4.0)
+    do(line, acts.unload, at=6.5)
+    assert line.machine[A] == PROCESSING and line.expected_finish[A] == 13.5
+    c = do(line, acts.wait, at=10.0)  # the arrival at 10 wakes it
+    assert c.action_seconds == 3.5 and line.ready_since[0] == 10.0
+    do(line, acts.wait, at=13.5)
+    assert line.machine[A] == FINISHED and line.ready_since[A] == 13.5
+    do(line, CI, at=15.0)
+    do(line, acts.wait, at=25.0)  # an arrival behind the head (20) wakes no wait
+    assert line.ci_count == 2 and line.ready_since[0] == 10.0
+    do(line, acts.load, at=27.5)  # the one of 20 becomes the head now
+    assert line.ci_count == 1 and line.ready_since[0] == 27.5
+
+
+def test_completions_are_immutable_reports() -> None:
+    line = Line(one_loader(), 0)
+    assert request(line, 0) is FIRST_REQUEST
+    c = do(line, line.actions.load, at=2.5)
+    assert (c.action, c.kind, c.action_seconds, c.step_seconds) == (8, Kind.LOAD, 2.5, 2.5)
+    with pytest.raises(AttributeError):
+        c.valid = False  # type: ignore[misc]
+    assert line.completion[0] is c
 
 
 # ============================================================================ validation

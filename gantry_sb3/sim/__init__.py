@@ -18,7 +18,7 @@ from gantry_sb3.sim.backend import (
 from gantry_sb3.sim.controllers import FifoController, HeuristicController, RandomController
 from gantry_sb3.sim.episode import Episode, run_episode
 from gantry_sb3.sim.factory import make_line
-from gantry_sb3.sim.line import Line, LineSnapshot
+from gantry_sb3.sim.line import Line
 
 __all__ = [
     "ActionSpace",
@@ -33,7 +33,6 @@ __all__ = [
     "LineBackend",
     "LineConfig",
     "LineLayout",
-    "LineSnapshot",
     "LineStats",
     "LoaderConfig",
     "MachineState",

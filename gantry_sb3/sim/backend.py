@@ -21,7 +21,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from enum import IntEnum
-from typing import Protocol
+from typing import NamedTuple, Protocol
 
 from gantry_sb3.config.line import LineConfig
 
@@ -82,13 +82,13 @@ class ActionSpace:
         return Kind(action - self.n_stations + 1)
 
 
-@dataclass(frozen=True)
-class Completion:
+class Completion(NamedTuple):
     """Report of a loader's completed action, handed over with its next request.
 
     ``action_seconds`` is how long the action itself ran; ``step_seconds`` the time between the
     loader's previous request and this one, the length of its decision step (the two differ
-    only at the first request of an episode).
+    only at the first request of an episode). Immutable; a NamedTuple because one is built on
+    every request, and a frozen dataclass costs several times as much to build.
     """
 
     action: int  # global id, -1 before the first action of an episode
@@ -148,6 +148,7 @@ class LineLayout:
         ]
         self.areas: list[tuple[int, int]] = config.areas  # first and last station, inclusive
         self.n_loaders = len(self.areas)
+        self.start_stations: list[int] = config.start_stations
         self.actions = ActionSpace(n)
         self.failures = config.failures.enabled  # machines can fail
         # Travel time from Conveyor_In to each station: a drive takes the difference.
@@ -196,39 +197,48 @@ class LineBackend(Protocol):
     def machine(self) -> Sequence[int]:
         """:class:`MachineState` per station (EMPTY for the conveyors)."""
         ...
+
     @property
     def ci_count(self) -> int:
         """Workpieces queued at Conveyor_In."""
         ...
+
     @property
     def ready_since(self) -> Sequence[float]:
         """Since when a station's workpiece waits for pick-up (Conveyor_In: its queue head)."""
         ...
+
     @property
     def expected_finish(self) -> Sequence[float]:
         """Planned end of a processing machine's work (failures aside)."""
         ...
+
     @property
     def completion(self) -> Sequence[Completion]: ...
 
     def loader_pos(self, i: int) -> int:
         """Station loader i stands at, or departed from in its current drive."""
         ...
+
     def loader_kind(self, i: int) -> int: ...
     def loader_target(self, i: int) -> int: ...
     def loader_blocked(self, i: int) -> bool: ...
     def blocked_by(self, i: int) -> int:
         """The neighbour loader i is blocked by, or -1."""
         ...
+
     def is_blocking(self, i: int) -> bool:
         """Whether a neighbour of loader i is blocked by it."""
         ...
+
     def gripper(self, i: int) -> int:
         """Next work step of the held workpiece; ``n_steps`` = finished; -1 empty."""
         ...
+
     def occupied(self, i: int) -> tuple[int, int]:
         """Stations loader i occupies or will pass until its current motion stops."""
         ...
+
     def travel_time(self, a: int, b: int) -> float: ...
     def is_valid(self, i: int, action: int) -> bool:
         """Whether ``action`` would do what it says for loader i now (else it is a no-op)."""

@@ -1,15 +1,20 @@
 """Hand-written controllers: the study's FIFO job queue and a random valid policy.
 
-A controller decides for any requesting loader of a :class:`~gantry_sb3.sim.line.Line`; one
-instance may serve all loaders (it then also coordinates them through its reservations) or
-only some of them, as co-player next to learning agents.
+A controller decides for any requesting loader of a
+:class:`~gantry_sb3.sim.backend.LineBackend` and reads it only through the protocol's read API;
+one instance may serve all loaders (it then also coordinates them through its reservations) or
+only some of them, as co-player next to learning agents. Its ``reset(line)`` comes first, at the
+start of every episode (the request loop, :class:`~gantry_sb3.sim.episode.Episode`, calls it).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from gantry_sb3.sim.line import EMPTY, FINISHED, PROCESSING, Kind, Line
+from gantry_sb3.sim.backend import Kind, LineBackend, MachineState
+
+EMPTY, PROCESSING, FINISHED = MachineState.EMPTY, MachineState.PROCESSING, MachineState.FINISHED
+DRIVE = Kind.DRIVE
 
 
 class FifoController:
@@ -32,15 +37,11 @@ class FifoController:
         self._src: list[int] = []
         self._dst: list[int] = []
 
-    def reset(self, line: Line) -> None:
+    def reset(self, line: LineBackend) -> None:
         self._src = [-1] * line.n_loaders
         self._dst = [-1] * line.n_loaders
 
-    def _ensure(self, line: Line) -> None:
-        if len(self._src) != line.n_loaders:
-            self.reset(line)
-
-    def _free_destination(self, line: Line, i: int, step: int, pos: int) -> int:
+    def _free_destination(self, line: LineBackend, i: int, step: int, pos: int) -> int:
         """Nearest free, unreserved destination for a workpiece whose next step is ``step``."""
         lo, hi = line.areas[i]
         last = line.n_stations - 1
@@ -48,20 +49,19 @@ class FifoController:
             return last if hi == last else -1
         best, best_d = -1, 1e18
         reserved = self._dst
-        cum = line.cum
+        machine = line.machine
         for s in line.step_stations[step]:
-            if lo <= s <= hi and line.machine[s] == EMPTY and s not in reserved:
-                d = abs(cum[s] - cum[pos])
+            if lo <= s <= hi and machine[s] == EMPTY and s not in reserved:
+                d = line.travel_time(pos, s)
                 if d < best_d:
                     best, best_d = s, d
         return best
 
-    def decide(self, line: Line, i: int) -> int:
-        self._ensure(line)
+    def decide(self, line: LineBackend, i: int) -> int:
         acts = line.actions
         pos = line.loader_pos(i)
         done = line.completion[i]
-        if done.blocked and done.kind == Kind.DRIVE and line.is_blocking(i):
+        if done.blocked and done.kind == DRIVE and line.is_blocking(i):
             # Our drive ended in a head-on deadlock (see the line's deadlock rule): back off,
             # or both loaders would keep pushing against each other.
             way = self._give_way(line, i, pos)
@@ -93,11 +93,11 @@ class FifoController:
             self._src[i], self._dst[i] = src, dst
         return acts.load if pos == src else src
 
-    def _idle(self, line: Line, i: int, pos: int) -> int:
+    def _idle(self, line: LineBackend, i: int, pos: int) -> int:
         return self._give_way(line, i, pos)
 
     @staticmethod
-    def _give_way(line: Line, i: int, pos: int) -> int:
+    def _give_way(line: LineBackend, i: int, pos: int) -> int:
         lo, hi = line.areas[i]
         for j, away in ((i - 1, pos + 1), (i + 1, pos - 1)):
             if 0 <= j < line.n_loaders and line.blocked_by(j) == i and lo <= away <= hi:
@@ -105,26 +105,26 @@ class FifoController:
         return line.actions.wait
 
     @staticmethod
-    def _loadable(line: Line, s: int) -> bool:
+    def _loadable(line: LineBackend, s: int) -> bool:
         if s == 0:
             return line.ci_count > 0
         return line.machine[s] == FINISHED
 
-    def _jobs(self, line: Line, i: int) -> list[tuple[int, int, float]]:
+    def _jobs(self, line: LineBackend, i: int) -> list[tuple[int, int, float]]:
         """(source, destination, ready since) of every job loader i can carry out now."""
         lo, hi = line.areas[i]
         # Only sources between the neighbours: a job behind a neighbour would make the two
         # loaders cross, which the track does not allow (they would push against each other).
         if i > 0:
-            lo = max(lo, line.claim(i - 1)[1] + 1)
+            lo = max(lo, line.occupied(i - 1)[1] + 1)
         if i < line.n_loaders - 1:
-            hi = min(hi, line.claim(i + 1)[0] - 1)
+            hi = min(hi, line.occupied(i + 1)[0] - 1)
         others = [s for j, s in enumerate(self._src) if j != i]
         jobs = []
         if lo == 0 and line.ci_count > 0 and 0 not in others:
             dst = self._free_destination(line, i, 0, 0)
             if dst >= 0:
-                jobs.append((0, dst, line.ci_head_since))
+                jobs.append((0, dst, line.ready_since[0]))
         machine = line.machine
         for s in range(max(lo, 1), min(hi, line.n_stations - 2) + 1):
             if machine[s] == FINISHED and s not in others:
@@ -133,7 +133,7 @@ class FifoController:
                     jobs.append((s, dst, line.ready_since[s]))
         return jobs
 
-    def _choose_job(self, line: Line, i: int, pos: int) -> tuple[int, int]:
+    def _choose_job(self, line: LineBackend, i: int, pos: int) -> tuple[int, int]:
         """The oldest job."""
         jobs = self._jobs(line, i)
         if not jobs:
@@ -148,10 +148,10 @@ class RandomController:
     def __init__(self, seed: int | None = None) -> None:
         self._rng = np.random.default_rng(seed)
 
-    def reset(self, line: Line) -> None:
+    def reset(self, line: LineBackend) -> None:
         pass
 
-    def decide(self, line: Line, i: int) -> int:
+    def decide(self, line: LineBackend, i: int) -> int:
         valid = [a for a in range(line.actions.n) if line.is_valid(i, a)]
         return valid[int(self._rng.integers(len(valid)))]
 
@@ -168,7 +168,7 @@ class HeuristicController(FifoController):
     it loses to plain FIFO order (it starves Conveyor_In), so it is not used.
     """
 
-    def _idle(self, line: Line, i: int, pos: int) -> int:
+    def _idle(self, line: LineBackend, i: int, pos: int) -> int:
         way = self._give_way(line, i, pos)
         if way != line.actions.wait:
             return way
@@ -181,8 +181,8 @@ class HeuristicController(FifoController):
             nxt = line.station_step[s] + 1
             if self._free_destination(line, i, nxt, s) < 0 and nxt != line.n_steps:
                 continue
-            if line.finish_at[s] < best_t:
-                best, best_t = s, line.finish_at[s]
+            if line.expected_finish[s] < best_t:
+                best, best_t = s, line.expected_finish[s]
         if best < 0 or best == pos:
             return line.actions.wait
         return best

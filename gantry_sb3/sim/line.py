@@ -1,19 +1,22 @@
 """Continuous-time, event-driven simulator of a gantry-loader production line.
 
-The line is a straight track of stations ``0 .. n-1``: 0 is Conveyor_In, ``n-1`` is
-Conveyor_Out, the ones between are machines grouped into work steps. Loaders (I-loaders, one
-gripper) drive on the track, load and unload workpieces and wait. Each loader asks for its next
-action when its current one completes (a *request*); requests are asynchronous.
+:class:`Line` is the built-in :class:`~gantry_sb3.sim.backend.LineBackend`; the layers above
+build it through :func:`~gantry_sb3.sim.factory.make_line` and read it only through that
+protocol. The line is a straight track of stations ``0 .. n-1`` (its
+:class:`~gantry_sb3.sim.backend.LineLayout`): 0 is Conveyor_In, ``n-1`` is Conveyor_Out, the
+ones between are machines grouped into work steps. Loaders (I-loaders, one gripper) drive on the
+track, load and unload workpieces and wait. Each loader asks for its next action when its
+current one completes (a *request*); requests are asynchronous.
 
 Actions are global integers: ``0 .. n-1`` drive to that station, ``n`` load, ``n+1`` unload,
-``n+2`` wait (see :class:`ActionSpace`).
+``n+2`` wait (see :class:`~gantry_sb3.sim.backend.ActionSpace`).
 
 Track safety (never co-located, never passing):
-  Every loader *claims* the stations it occupies or is entering: a standing loader its station;
-  a moving loader the station it is entering and every station up to where its motion stops. A
-  drive is planned only up to the station before the neighbour's claim; arriving there, the
+  Every loader *occupies* the stations it stands at or is entering: a standing loader its
+  station; a moving loader the station it is entering and every station up to where its motion
+  stops. A drive is planned only up to the station before the neighbour's; arriving there, the
   loader re-plans (the neighbour may have moved on) or stops in front and is *blocked* until the
-  way is free. Claims are disjoint at all times, so loaders never share a station.
+  way is free. These station ranges are disjoint at all times, so loaders never share a station.
 Deadlock rule:
   Two loaders blocked by each other (driving towards each other) would wait forever. The loader
   that becomes blocked second ends its drive where it is and requests a new decision; the first
@@ -32,9 +35,6 @@ The horizon:
   requests strictly before it: the episode ends on a request that falls exactly on ``until``
   (no decision of length 0 after it). What such a loader's last action achieved is still
   reported, by :meth:`Line.pending_completion`, so the final transition keeps its reward.
-
-No Gymnasium or SB3 here: the layers above read the state through the attributes documented on
-:class:`Line` and :meth:`Line.snapshot`.
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ from __future__ import annotations
 import heapq
 import math
 from collections import deque
-from dataclasses import dataclass
+from collections.abc import Callable
 
 import numpy as np
 
@@ -53,15 +53,22 @@ from gantry_sb3.sim.backend import (
     Completion,
     Controller,
     Kind,
+    LineLayout,
     LineStats,
     MachineState,
     RewardType,
 )
+from gantry_sb3.sim.episode import run_episode
 
 # Module-level aliases of the enum members: a global lookup is cheaper than an enum attribute.
 EMPTY, PROCESSING, FINISHED, FAILED = MachineState
 IDLE, DRIVE, LOAD, UNLOAD, WAIT = Kind
-_EV_ARRIVAL, _EV_DONE, _EV_STOP, _EV_RELEASE, _EV_PROC, _EV_FAIL, _EV_REPAIR = range(7)
+NO_REWARD, LOADED, UNLOADED, DELIVERED, WAITED_BLOCKING, INVALID = RewardType
+
+_KIND_NAMES = tuple(kind.name.lower() for kind in (DRIVE, LOAD, UNLOAD, WAIT))  # stats() keys
+
+_heappush = heapq.heappush
+_heappop = heapq.heappop
 
 
 def index_of(value: object, size: int, what: str) -> int:
@@ -85,12 +92,6 @@ def index_of(value: object, size: int, what: str) -> int:
     if not 0 <= value < size:
         raise ValueError(f"{what} {value} out of range 0..{size - 1}")
     return value
-
-
-_FIRST = FIRST_REQUEST
-# Enum members by value: indexing a tuple is several times cheaper than calling the enum.
-_KIND_OF = (Kind.DRIVE, Kind.LOAD, Kind.UNLOAD, Kind.WAIT)
-_REWARD_OF = tuple(RewardType)
 
 
 class _Loader:
@@ -127,7 +128,7 @@ class _Loader:
         self.index = index
         self.area_lo, self.area_hi = area
         self.pos = pos  # station it stands at, or departed from in the current motion
-        self.kind = IDLE
+        self.kind: Kind = IDLE
         self.action = -1
         self.target = pos
         self.t_start = 0.0
@@ -144,61 +145,50 @@ class _Loader:
         self.gripper = -1  # next work step of the held workpiece (steps = finished), -1 empty
         self.grip_wp = -1
         self.token = 0  # bumped on every new action so stale events are ignored
-        self.pending = False
+        self.pending = False  # its action is complete, its request not served yet
         self.last_request = 0.0
-        self.rtype = RewardType.NONE
+        self.rtype: RewardType = NO_REWARD
         self.rstep = -1
         self.valid = True
 
-
-@dataclass(frozen=True)
-class LoaderView:
-    position: str
-    kind: Kind
-    target: str
-    blocked: bool
-    gripper_next_step: int  # -1 empty, k = next work step, steps = finished workpiece
+    def report(self, now: float) -> Completion:
+        """What the loader's completed action achieved, as handed over with its request."""
+        return Completion(
+            self.action, self.kind, now - self.t_start, self.was_blocked, self.rtype, self.rstep,
+            now - self.last_request, self.valid,
+        )  # fmt: skip
 
 
-@dataclass(frozen=True)
-class LineSnapshot:
-    """Read-only picture of the line at one instant."""
-
-    time: float
-    machines: tuple[MachineState, ...]  # per work station (index 1..n-2 of the track)
-    conveyor_in: int  # workpieces queued at Conveyor_In
-    loaders: tuple[LoaderView, ...]
+# An event on the heap: (time, sequence number, handler, a, b). The handler is a plain function
+# of the line, not a bound method, so the heap refers to no particular line (a copy of the state
+# acts on the copy); the sequence number keeps same-time events in the order they were scheduled
+# and is never equal, so tuples never compare handlers.
+_Event = tuple[float, int, Callable[["Line", int, int], None], int, int]
 
 
 class Line:
-    """The shared simulator. See the module docstring for the rules.
+    """The built-in event loop behind :class:`~gantry_sb3.sim.backend.LineBackend`.
 
-    Read-only state used by the layers above (do not mutate):
-      ``time``, ``machine`` (state per station, EMPTY for conveyors), ``ci_count``,
-      ``loader_pos(i)``, ``loader_kind(i)``, ``loader_target(i)``, ``loader_blocked(i)``,
-      ``gripper(i)``, ``completion[i]``.
+    See the module docstring for the rules. The read API (``time``, ``finished``, ``machine``,
+    ``ci_count``, ``ready_since``, ``expected_finish``, ``completion``, ``loader_*``, ``gripper``,
+    ``occupied``, ``travel_time``, ``is_valid``, ...) is the protocol's; read it, never write it.
     """
 
     def __init__(self, config: LineConfig | None = None, seed: int | None = None) -> None:
         self.config = config if config is not None else LineConfig()
-        cfg = self.config
-        self.station_names: list[str] = cfg.station_names
-        self.n_stations = n = len(self.station_names)
-        self.station_step: list[int] = cfg.station_steps
-        self.n_steps: int = cfg.steps
-        self.step_stations: list[list[int]] = [
-            [s for s in range(n) if self.station_step[s] == k] for k in range(cfg.steps)
+        self.layout = layout = LineLayout(self.config)
+        self.station_names: list[str] = layout.station_names
+        self.n_stations = layout.n_stations
+        self.station_step: list[int] = layout.station_step
+        self.n_steps: int = layout.n_steps
+        self.step_stations: list[list[int]] = layout.step_stations
+        self.areas: list[tuple[int, int]] = layout.areas
+        self.n_loaders = layout.n_loaders
+        self.actions: ActionSpace = layout.actions
+        self._position = layout.position  # the layout's own list, read by the motion code
+        self._proc_time = [
+            self.config.step_processing_times[k] if k >= 0 else 0.0 for k in self.station_step
         ]
-        seg = cfg.segment_times
-        self.cum: list[float] = [0.0]
-        for t in seg:
-            self.cum.append(self.cum[-1] + t)
-        self.actions = ActionSpace(n)
-        self.areas: list[tuple[int, int]] = cfg.areas
-        self.n_loaders = len(self.areas)
-        self._proc_time = (
-            [0.0] + [cfg.step_processing_times[k] for k in self.station_step[1:-1]] + [0.0]
-        )
         self._seed = seed
         self.reset(seed)
 
@@ -219,128 +209,38 @@ class Line:
         cfg = self.config
         n = self.n_stations
         self.time = 0.0
-        self._heap: list[tuple[float, int, int, int, int]] = []
+        self._heap: list[_Event] = []
         self._seq = 0
-        self.machine: list[int] = [EMPTY] * n
+        self.machine: list[MachineState] = [EMPTY] * n
         self._machine_wp = [-1] * n
         self._machine_token = [0] * n
-        self.ready_since: list[float] = [0.0] * n  # when a machine's workpiece finished
-        self.finish_at: list[float] = [0.0] * n  # planned end of processing (failures aside)
+        # Since when a station's workpiece waits for pick-up (Conveyor_In: its queue head).
+        self.ready_since: list[float] = [0.0] * n
+        self.expected_finish: list[float] = [0.0] * n  # planned end of processing
         self._ttf = [math.inf] * n  # remaining processing time until the next failure
         if cfg.failures.enabled:
             for s in range(1, n - 1):
                 self._ttf[s] = self._rng_fail.exponential(cfg.failures.mtbf)
         self._ci: deque[int] = deque()
         self.ci_count = 0
-        self.ci_head_since = 0.0
         self._arrival_paused = False
         self._next_wp = 0
         self.arrived = self.finished = self.destroyed = 0
         self.deliveries: list[float] = []
         self._loaders = [
             _Loader(i, s, a)
-            for i, (s, a) in enumerate(zip(cfg.start_stations, self.areas, strict=True))
+            for i, (s, a) in enumerate(zip(self.layout.start_stations, self.areas, strict=True))
         ]
-        self.completion: list[Completion] = [_FIRST] * self.n_loaders
-        self._counts = [[0, 0, 0, 0] for _ in range(self.n_loaders)]
+        self.completion: list[Completion] = [FIRST_REQUEST] * self.n_loaders
+        self._counts = [[0] * len(_KIND_NAMES) for _ in range(self.n_loaders)]  # by Kind
         self._invalid = [0] * self.n_loaders
-        self._pending: list[int] = list(range(self.n_loaders))
         for ld in self._loaders:
             ld.pending = True
-        self._push(0.0, _EV_ARRIVAL, 0, 0)
+        self._n_pending = self.n_loaders  # loaders with an unserved request
+        self._n_waiting = 0  # loaders in a wait that has not ended
+        self._n_blocked = 0  # loaders blocked by a neighbour
+        self._push(0.0, Line._on_arrival, 0, 0)
 
-    # ------------------------------------------------------------------ read access
-    def loader_pos(self, i: int) -> int:
-        return self._loaders[i].pos
-
-    def loader_kind(self, i: int) -> int:
-        return self._loaders[i].kind
-
-    def loader_target(self, i: int) -> int:
-        return self._loaders[i].target
-
-    def loader_blocked(self, i: int) -> bool:
-        return self._loaders[i].blocked
-
-    def blocked_by(self, i: int) -> int:
-        """The neighbour loader i is blocked by, or -1."""
-        return self._loaders[i].blocked_by
-
-    def gripper(self, i: int) -> int:
-        """Next work step of the workpiece in loader i's gripper; ``n_steps`` = finished; -1 empty."""
-        return self._loaders[i].gripper
-
-    def is_blocking(self, i: int) -> bool:
-        """Whether a neighbour of loader i is blocked by it."""
-        for j in (i - 1, i + 1):
-            if 0 <= j < self.n_loaders and self._loaders[j].blocked_by == i:
-                return True
-        return False
-
-    def claim(self, i: int) -> tuple[int, int]:
-        """Stations loader i occupies or is entering, now and until its motion stops."""
-        return self._claim(self._loaders[i], self.time)
-
-    def snapshot(self) -> LineSnapshot:
-        names = self.station_names
-        return LineSnapshot(
-            time=self.time,
-            machines=tuple(MachineState(m) for m in self.machine[1:-1]),
-            conveyor_in=self.ci_count,
-            loaders=tuple(
-                LoaderView(names[ld.pos], Kind(ld.kind), names[ld.target], ld.blocked, ld.gripper)
-                for ld in self._loaders
-            ),
-        )
-
-    def stats(self) -> LineStats:
-        blocked = []
-        for ld in self._loaders:
-            extra = self.time - ld.blocked_since if ld.blocked else 0.0
-            blocked.append(ld.blocked_total + extra)
-        kinds = ("drive", "load", "unload", "wait")
-        return LineStats(
-            sim_time=self.time,
-            arrived=self.arrived,
-            finished=self.finished,
-            destroyed=self.destroyed,
-            queued=self.ci_count,
-            in_machines=sum(1 for wp in self._machine_wp if wp >= 0),
-            in_grippers=sum(1 for ld in self._loaders if ld.gripper >= 0),
-            actions=[dict(zip(kinds, c, strict=True)) for c in self._counts],
-            invalid=list(self._invalid),
-            blocked_time=blocked,
-            deliveries=list(self.deliveries),
-        )
-
-    # ------------------------------------------------------------------ validity
-    def is_valid(self, i: int, action: int) -> bool:
-        """Whether ``action`` would do what it says for loader i now (else it is a no-op)."""
-        ld = self._loaders[i]
-        n = self.n_stations
-        if action < n:
-            return action != ld.pos and ld.area_lo <= action <= ld.area_hi
-        if action == n:  # load
-            if ld.gripper >= 0:
-                return False
-            s = ld.pos
-            if s == 0:
-                return self.ci_count > 0
-            return s < n - 1 and self.machine[s] == FINISHED
-        if action == n + 1:  # unload
-            g = ld.gripper
-            if g < 0:
-                return False
-            s = ld.pos
-            if s == n - 1:
-                return g == self.n_steps
-            return 0 < s < n - 1 and self.station_step[s] == g and self.machine[s] == EMPTY
-        return action == n + 2
-
-    def valid_actions(self, i: int) -> list[bool]:
-        return [self.is_valid(i, a) for a in range(self.actions.n)]
-
-    # ------------------------------------------------------------------ the request loop
     def next_request(self, until: float = math.inf) -> int:
         """Advance to the next request before ``until`` and return the requesting loader.
 
@@ -351,31 +251,33 @@ class Line:
         The returned loader must get its decision through :meth:`apply` before the next call.
         """
         heap = self._heap
+        process = self._process
         while True:
-            if self._pending:
+            if self._n_pending:
                 # Same-instant events first, so every request at t sees the whole state at t.
-                while heap and heap[0][0] <= self.time:
-                    self._process(heapq.heappop(heap))
-                if self.time >= until:
+                now = self.time
+                while heap and heap[0][0] <= now:
+                    process(_heappop(heap))
+                if now >= until:
                     return -1
-                i = min(self._pending)
-                self._pending.remove(i)
-                ld = self._loaders[i]
+                for ld in self._loaders:  # left to right
+                    if ld.pending:
+                        break
                 ld.pending = False
+                self._n_pending -= 1
+                i = ld.index
                 if ld.action >= 0:
-                    self.completion[i] = Completion(
-                        ld.action, _KIND_OF[ld.kind], self.time - ld.t_start, ld.was_blocked,
-                        _REWARD_OF[ld.rtype], ld.rstep, self.time - ld.last_request, ld.valid,
-                    )  # fmt: skip
+                    self.completion[i] = ld.report(now)
                 ld.kind = IDLE
-                ld.last_request = self.time
+                ld.last_request = now
                 return i
             if not heap or heap[0][0] > until:
-                self.time = max(self.time, until) if until < math.inf else self.time
+                if until < math.inf and until > self.time:
+                    self.time = until
                 return -1
-            ev = heapq.heappop(heap)
+            ev = _heappop(heap)
             self.time = ev[0]
-            self._process(ev)
+            process(ev)
 
     def pending_completion(self, i: int) -> Completion | None:
         """Loader i's completed action whose request has not been served yet, else None.
@@ -386,10 +288,7 @@ class Line:
         ld = self._loaders[index_of(i, self.n_loaders, "loader")]
         if not ld.pending or ld.action < 0:
             return None
-        return Completion(
-            ld.action, _KIND_OF[ld.kind], self.time - ld.t_start, ld.was_blocked,
-            _REWARD_OF[ld.rtype], ld.rstep, self.time - ld.last_request, ld.valid,
-        )  # fmt: skip
+        return ld.report(self.time)
 
     def apply(self, i: int, action: int) -> None:
         """Start ``action`` (a global id) for the requesting loader i.
@@ -413,90 +312,171 @@ class Line:
         ld.t_start = now
         ld.valid = valid
         ld.was_blocked = False
-        ld.rtype = RewardType.NONE if valid else RewardType.INVALID
+        ld.rtype = NO_REWARD if valid else INVALID
         ld.rstep = -1
         ld.token += 1
         if action < n:
             ld.kind = DRIVE
-            self._counts[i][0] += 1
             if valid:
                 ld.target = action
                 self._start_motion(ld, now, cfg.drive_overhead)
             else:
                 self._invalid[i] += 1
-                dist = abs(self.cum[action] - self.cum[ld.pos])
-                self._push(
-                    now + max(cfg.drive_overhead + dist, cfg.idle_time), _EV_DONE, i, ld.token
-                )
+                drive = cfg.drive_overhead + self.travel_time(ld.pos, action)
+                self._push(now + max(drive, cfg.idle_time), Line._on_done, i, ld.token)
         elif action == n + 2:
             ld.kind = WAIT
-            self._counts[i][3] += 1
+            self._n_waiting += 1
             ld.blocking_wait = self.is_blocking(i)
-            self._push(now + cfg.wait_timeout, _EV_DONE, i, ld.token)
+            self._push(now + cfg.wait_timeout, Line._on_done, i, ld.token)
         else:
             is_load = action == n
             ld.kind = LOAD if is_load else UNLOAD
-            self._counts[i][1 if is_load else 2] += 1
             if not valid:
                 self._invalid[i] += 1
-            self._push(now + (cfg.load_time if is_load else cfg.unload_time), _EV_DONE, i, ld.token)
+            seconds = cfg.load_time if is_load else cfg.unload_time
+            self._push(now + seconds, Line._on_done, i, ld.token)
+        self._counts[i][ld.kind] += 1
         self._loader_changed(i)
 
     def run(self, controller: Controller, until: float) -> LineStats:
-        """Run the episode to ``until`` seconds with one controller deciding for every loader.
+        """Run the current episode to ``until`` seconds with one controller for every loader.
 
-        Requests at ``until`` itself are not served (the episode ends on them).
+        The same as :func:`~gantry_sb3.sim.episode.run_episode`; requests at ``until`` itself
+        are not served (the episode ends on them).
         """
-        controller.reset(self)
-        while True:
-            i = self.next_request(until)
-            if i < 0:
-                return self.stats()
-            self.apply(i, controller.decide(self, i))
+        return run_episode(self, controller, until)
 
-    # ------------------------------------------------------------------ internals
-    def _push(self, t: float, kind: int, a: int, b: int) -> None:
+    def stats(self) -> LineStats:
+        now = self.time
+        blocked = [
+            ld.blocked_total + (now - ld.blocked_since if ld.blocked else 0.0)
+            for ld in self._loaders
+        ]
+        return LineStats(
+            sim_time=now,
+            arrived=self.arrived,
+            finished=self.finished,
+            destroyed=self.destroyed,
+            queued=self.ci_count,
+            in_machines=sum(1 for wp in self._machine_wp if wp >= 0),
+            in_grippers=sum(1 for ld in self._loaders if ld.gripper >= 0),
+            actions=[dict(zip(_KIND_NAMES, c, strict=True)) for c in self._counts],
+            invalid=list(self._invalid),
+            blocked_time=blocked,
+            deliveries=list(self.deliveries),
+        )
+
+    # ------------------------------------------------------------------ read access
+    def loader_pos(self, i: int) -> int:
+        return self._loaders[i].pos
+
+    def loader_kind(self, i: int) -> Kind:
+        return self._loaders[i].kind
+
+    def loader_target(self, i: int) -> int:
+        return self._loaders[i].target
+
+    def loader_blocked(self, i: int) -> bool:
+        return self._loaders[i].blocked
+
+    def blocked_by(self, i: int) -> int:
+        """The neighbour loader i is blocked by, or -1."""
+        return self._loaders[i].blocked_by
+
+    def gripper(self, i: int) -> int:
+        """Next work step of the workpiece in loader i's gripper; ``n_steps`` = finished; -1 empty."""
+        return self._loaders[i].gripper
+
+    def is_blocking(self, i: int) -> bool:
+        """Whether a neighbour of loader i is blocked by it."""
+        if not self._n_blocked:
+            return False
+        for j in (i - 1, i + 1):
+            if 0 <= j < self.n_loaders and self._loaders[j].blocked_by == i:
+                return True
+        return False
+
+    def occupied(self, i: int) -> tuple[int, int]:
+        """Stations loader i occupies or will pass until its current motion stops."""
+        return self._occupied(self._loaders[i], self.time)
+
+    def travel_time(self, a: int, b: int) -> float:
+        """Driving time between stations a and b, without the drive overhead."""
+        position = self._position
+        return abs(position[b] - position[a])
+
+    def is_valid(self, i: int, action: int) -> bool:
+        """Whether ``action`` would do what it says for loader i now (else it is a no-op)."""
+        ld = self._loaders[i]
+        n = self.n_stations
+        if action < n:
+            return action != ld.pos and ld.area_lo <= action <= ld.area_hi
+        if action == n:  # load
+            if ld.gripper >= 0:
+                return False
+            s = ld.pos
+            if s == 0:
+                return self.ci_count > 0
+            return s < n - 1 and self.machine[s] == FINISHED
+        if action == n + 1:  # unload
+            g = ld.gripper
+            if g < 0:
+                return False
+            s = ld.pos
+            if s == n - 1:
+                return g == self.n_steps
+            return 0 < s < n - 1 and self.station_step[s] == g and self.machine[s] == EMPTY
+        return action == n + 2
+
+    # ------------------------------------------------------------------ events
+    def _push(self, t: float, handler: Callable[[Line, int, int], None], a: int, b: int) -> None:
         self._seq += 1
-        heapq.heappush(self._heap, (t, self._seq, kind, a, b))
+        _heappush(self._heap, (t, self._seq, handler, a, b))
 
-    def _process(self, ev: tuple[float, int, int, int, int]) -> None:
-        _t, _seq, kind, a, b = ev
-        if kind == _EV_DONE:
-            ld = self._loaders[a]
-            if ld.token == b:
-                self._finish(ld)
-        elif kind == _EV_PROC:
-            if self._machine_token[a] == b:
-                self.machine[a] = FINISHED
-                self.ready_since[a] = self.time
-                self._passive(a)
-        elif kind == _EV_ARRIVAL:
-            self._arrive()
-        elif kind == _EV_STOP:
-            ld = self._loaders[a]
-            if ld.token == b:
-                self._on_stop(ld)
-        elif kind == _EV_RELEASE:
-            ld = self._loaders[a]
-            if ld.token == b and ld.blocked:
-                self._retry(ld)
-        elif kind == _EV_FAIL:
-            if self._machine_token[a] == b:
-                self.machine[a] = FAILED
-                f = self.config.failures
-                repair = self._rng_fail.gamma(f.erlang_k, f.mttr / f.erlang_k)
-                self._machine_token[a] += 1
-                self._push(self.time + repair, _EV_REPAIR, a, self._machine_token[a])
-                self._passive(a)
-        elif kind == _EV_REPAIR and self._machine_token[a] == b:
+    def _process(self, ev: _Event) -> None:
+        ev[2](self, ev[3], ev[4])
+
+    def _on_done(self, i: int, token: int) -> None:
+        ld = self._loaders[i]
+        if ld.token == token:
+            self._finish(ld)
+
+    def _on_stop(self, i: int, token: int) -> None:
+        ld = self._loaders[i]
+        if ld.token == token:
+            self._arrive_at_stop(ld)
+
+    def _on_release(self, i: int, token: int) -> None:
+        ld = self._loaders[i]
+        if ld.token == token and ld.blocked:
+            self._retry(ld)
+
+    def _on_processed(self, s: int, token: int) -> None:
+        if self._machine_token[s] == token:
+            self.machine[s] = FINISHED
+            self.ready_since[s] = self.time
+            self._passive(s)
+
+    def _on_failure(self, s: int, token: int) -> None:
+        if self._machine_token[s] == token:
+            self.machine[s] = FAILED
+            f = self.config.failures
+            repair = self._rng_fail.gamma(f.erlang_k, f.mttr / f.erlang_k)
+            self._machine_token[s] += 1
+            self._push(self.time + repair, Line._on_repair, s, self._machine_token[s])
+            self._passive(s)
+
+    def _on_repair(self, s: int, token: int) -> None:
+        if self._machine_token[s] == token:
             # The repaired machine is empty: its workpiece is scrapped, and counted.
-            self.machine[a] = EMPTY
-            self._machine_wp[a] = -1
+            self.machine[s] = EMPTY
+            self._machine_wp[s] = -1
             self.destroyed += 1
-            self._ttf[a] = self._rng_fail.exponential(self.config.failures.mtbf)
-            self._passive(a)
+            self._ttf[s] = self._rng_fail.exponential(self.config.failures.mtbf)
+            self._passive(s)
 
-    def _arrive(self) -> None:
+    def _on_arrival(self, _a: int = 0, _b: int = 0) -> None:
         if self.ci_count >= self.config.conveyor_in_capacity:
             self._arrival_paused = True  # the source waits until Conveyor_In has room
             return
@@ -505,48 +485,51 @@ class Line:
         self.arrived += 1
         self.ci_count += 1
         if self.ci_count == 1:
-            self.ci_head_since = self.time
+            self.ready_since[0] = self.time
             self._passive(0)
         iv = self.config.arrival_interval
         dt = iv if not isinstance(iv, tuple) else self._rng_arrival.uniform(iv[0], iv[1])
-        self._push(self.time + dt, _EV_ARRIVAL, 0, 0)
+        self._push(self.time + dt, Line._on_arrival, 0, 0)
 
     def _finish(self, ld: _Loader) -> None:
         """The loader's action is complete: apply its effect and queue its request."""
         now = self.time
         kind = ld.kind
-        if kind == LOAD and ld.valid:
-            s = ld.pos
-            if s == 0:
-                ld.grip_wp = self._ci.popleft()
-                ld.gripper = 0
-                self.ci_count -= 1
-                self.ci_head_since = now
-                if self._arrival_paused:
-                    self._arrival_paused = False
-                    self._arrive()
-            else:
-                ld.grip_wp = self._machine_wp[s]
-                ld.gripper = self.station_step[s] + 1
-                self.machine[s] = EMPTY
-                self._machine_wp[s] = -1
-            ld.rtype = RewardType.LOAD
-        elif kind == UNLOAD and ld.valid:
-            s = ld.pos
-            if s == self.n_stations - 1:
-                self.finished += 1
-                self.deliveries.append(now)
-                ld.rtype = RewardType.DELIVER
-            else:
-                self._machine_wp[s] = ld.grip_wp
-                self._start_processing(s)
-                ld.rtype = RewardType.UNLOAD
-                ld.rstep = self.station_step[s]
-            ld.gripper = -1
-            ld.grip_wp = -1
+        if kind == LOAD:
+            if ld.valid:
+                s = ld.pos
+                if s == 0:
+                    ld.grip_wp = self._ci.popleft()
+                    ld.gripper = 0
+                    self.ci_count -= 1
+                    self.ready_since[0] = now
+                    if self._arrival_paused:
+                        self._arrival_paused = False
+                        self._on_arrival()
+                else:
+                    ld.grip_wp = self._machine_wp[s]
+                    ld.gripper = self.station_step[s] + 1
+                    self.machine[s] = EMPTY
+                    self._machine_wp[s] = -1
+                ld.rtype = LOADED
+        elif kind == UNLOAD:
+            if ld.valid:
+                s = ld.pos
+                if s == self.n_stations - 1:
+                    self.finished += 1
+                    self.deliveries.append(now)
+                    ld.rtype = DELIVERED
+                else:
+                    self._machine_wp[s] = ld.grip_wp
+                    self._start_processing(s)
+                    ld.rtype = UNLOADED
+                    ld.rstep = self.station_step[s]
+                ld.gripper = -1
+                ld.grip_wp = -1
         elif kind == WAIT:
+            self._n_waiting -= 1
             if ld.blocking_wait or self.is_blocking(ld.index):
-                ld.rtype = RewardType.WAIT_BLOCKING
+                ld.rtype = WAITED_BLOCKING
         elif kind == DRIVE:
             if ld.blocked:
                 self._unblock(ld, now)
@@ -554,7 +537,7 @@ class Line:
             ld.dir = 0
             ld.stop = ld.pos
         ld.pending = True
-        self._pending.append(ld.index)
+        self._n_pending += 1
 
     def _start_processing(self, s: int) -> None:
         cfg = self.config
@@ -564,39 +547,48 @@ class Line:
         self.machine[s] = PROCESSING
         self._machine_token[s] += 1
         tok = self._machine_token[s]
-        self.finish_at[s] = self.time + p
+        self.expected_finish[s] = self.time + p
         ttf = self._ttf[s]
         if ttf < p:  # fails after ttf seconds of processing
             self._ttf[s] = math.inf
-            self._push(self.time + ttf, _EV_FAIL, s, tok)
+            self._push(self.time + ttf, Line._on_failure, s, tok)
         else:
             self._ttf[s] = ttf - p
-            self._push(self.time + p, _EV_PROC, s, tok)
+            self._push(self.time + p, Line._on_processed, s, tok)
 
     # ---- waking waits -------------------------------------------------------------------
     def _passive(self, station: int) -> None:
         """A passive change at ``station``: end the waits it concerns."""
+        if not self._n_waiting:
+            return
         area_only = self.config.wait_wakes_on == "area"
+        now = self.time
         for ld in self._loaders:
-            if ld.kind == WAIT and not ld.pending and ld.t_start < self.time:
+            if ld.kind == WAIT and not ld.pending and ld.t_start < now:
                 if area_only and not ld.area_lo <= station <= ld.area_hi:
                     continue
                 self._end_wait(ld)
 
     def _loader_changed(self, i: int) -> None:
         """Loader i started an action, or was blocked or released: tell the others."""
-        now = self.time
-        area_only = self.config.wait_wakes_on == "area"
-        lo = hi = -1
-        if area_only:
-            lo, hi = self._claim(self._loaders[i], now)
-        for ld in self._loaders:
-            if ld.index == i:
-                continue
-            if ld.kind == WAIT and not ld.pending and ld.t_start < now:
-                if area_only and (hi < ld.area_lo or lo > ld.area_hi):
+        if self._n_waiting:
+            now = self.time
+            area_only = self.config.wait_wakes_on == "area"
+            lo = hi = -1
+            if area_only:
+                lo, hi = self._occupied(self._loaders[i], now)
+            for ld in self._loaders:
+                if ld.index == i:
                     continue
-                self._end_wait(ld)
+                if ld.kind == WAIT and not ld.pending and ld.t_start < now:
+                    if area_only and (hi < ld.area_lo or lo > ld.area_hi):
+                        continue
+                    self._end_wait(ld)
+        if self._n_blocked:
+            self._release_followers(i)
+
+    def _release_followers(self, i: int) -> None:
+        """Let the neighbours blocked by loader i try again."""
         for j in (i - 1, i + 1):
             if 0 <= j < self.n_loaders:
                 nb = self._loaders[j]
@@ -608,26 +600,26 @@ class Line:
         self._finish(ld)
 
     # ---- motion -------------------------------------------------------------------------
-    def _claim(self, ld: _Loader, t: float) -> tuple[int, int]:
+    def _occupied(self, ld: _Loader, t: float) -> tuple[int, int]:
         if not ld.moving or t < ld.t_dep:
             return (min(ld.pos, ld.stop), max(ld.pos, ld.stop)) if ld.moving else (ld.pos, ld.pos)
-        cum = self.cum
-        base = cum[ld.pos]
+        position = self._position
+        base = position[ld.pos]
         t0 = ld.t_dep
         d = ld.dir
         x = ld.pos + d
         # The station being entered: the first one ahead not yet passed (strictly, so that the
         # moment a loader passes a station, that station is free for the loader behind).
-        while x != ld.stop and t0 + abs(cum[x] - base) <= t:
+        while x != ld.stop and t0 + abs(position[x] - base) <= t:
             x += d
         return (x, ld.stop) if d > 0 else (ld.stop, x)
 
     def _limit(self, ld: _Loader, t: float) -> int:
-        """Farthest station towards ``ld.target`` reachable without entering a neighbour's claim."""
+        """Farthest station towards ``ld.target`` reachable without entering a neighbour's."""
         d = 1 if ld.target > ld.pos else -1
         j = ld.index + d
         if 0 <= j < self.n_loaders:
-            lo, hi = self._claim(self._loaders[j], t)
+            lo, hi = self._occupied(self._loaders[j], t)
             if d > 0:
                 return min(ld.target, lo - 1)
             return max(ld.target, hi + 1)
@@ -643,9 +635,11 @@ class Line:
         ld.dir = d
         ld.stop = stop
         ld.t_dep = t + overhead
-        self._push(ld.t_dep + abs(self.cum[stop] - self.cum[ld.pos]), _EV_STOP, ld.index, ld.token)
+        position = self._position
+        arrival = ld.t_dep + abs(position[stop] - position[ld.pos])
+        self._push(arrival, Line._on_stop, ld.index, ld.token)
 
-    def _on_stop(self, ld: _Loader) -> None:
+    def _arrive_at_stop(self, ld: _Loader) -> None:
         now = self.time
         ld.pos = ld.stop
         ld.moving = False
@@ -658,13 +652,12 @@ class Line:
             ld.moving = True
             ld.stop = stop
             ld.t_dep = now
-            self._push(now + abs(self.cum[stop] - self.cum[ld.pos]), _EV_STOP, ld.index, ld.token)
+            position = self._position
+            arrival = now + abs(position[stop] - position[ld.pos])
+            self._push(arrival, Line._on_stop, ld.index, ld.token)
             # It leaves its stop station at once: a neighbour blocked by it may follow now.
-            for j in (ld.index - 1, ld.index + 1):
-                if 0 <= j < self.n_loaders:
-                    nb = self._loaders[j]
-                    if nb.blocked and nb.blocked_by == ld.index and not nb.pending:
-                        self._retry(nb)
+            if self._n_blocked:
+                self._release_followers(ld.index)
             return
         self._block(ld, now, ld.dir, first_try=False)
 
@@ -678,13 +671,14 @@ class Line:
         if other.blocked and other.blocked_by == ld.index:
             # Deadlock rule: the loader blocked second ends its drive where it is.
             if first_try:  # it could not move at all: give the no-op its idle time
-                self._push(t + self.config.idle_time, _EV_DONE, ld.index, ld.token)
+                self._push(t + self.config.idle_time, Line._on_done, ld.index, ld.token)
             else:
                 self._finish(ld)
             return
         ld.blocked = True
         ld.blocked_by = j
         ld.blocked_since = t
+        self._n_blocked += 1
         self._schedule_release(ld, other)
         self._loader_changed(ld.index)
 
@@ -692,9 +686,10 @@ class Line:
         # A neighbour moving away frees the station in front at a known time.
         x = ld.pos + ld.dir
         if other.moving and other.dir == ld.dir and x != other.stop:
-            t = other.t_dep + abs(self.cum[x] - self.cum[other.pos])
-            if t > self.time:  # else the station is free already (same expression as _claim)
-                self._push(t, _EV_RELEASE, ld.index, ld.token)
+            position = self._position
+            t = other.t_dep + abs(position[x] - position[other.pos])
+            if t > self.time:  # else the station is free already (same expression as _occupied)
+                self._push(t, Line._on_release, ld.index, ld.token)
 
     def _retry(self, ld: _Loader) -> None:
         now = self.time
@@ -710,3 +705,4 @@ class Line:
         ld.blocked = False
         ld.blocked_total += t - ld.blocked_since
         ld.blocked_by = -1
+        self._n_blocked -= 1
