@@ -166,30 +166,45 @@ class MaskedReplayBuffer(ReplayBuffer):
     def _get_samples(
         self, batch_inds: np.ndarray, env: VecNormalize | None = None
     ) -> MaskedReplayBufferSamples:  # type: ignore[override]
-        env_inds = self.rng.integers(0, self.n_envs, size=len(batch_inds))
-        if self.optimize_memory_usage:
-            next_obs = self.observations[(batch_inds + 1) % self.buffer_size, env_inds]
+        if self.n_envs == 1:
+            # Nothing to draw (integers(0, 1) consumes no randomness), and take() on the one
+            # env's rows copies the same data as fancy indexing at half the cost
+            def pick(array: np.ndarray, inds: np.ndarray) -> np.ndarray:
+                return array[:, 0].take(inds, axis=0)
         else:
-            next_obs = self.next_observations[batch_inds, env_inds]
+            env_inds = self.rng.integers(0, self.n_envs, size=len(batch_inds))
+
+            def pick(array: np.ndarray, inds: np.ndarray) -> np.ndarray:
+                return array[inds, env_inds]
+
+        if self.optimize_memory_usage:
+            next_obs = pick(self.observations, (batch_inds + 1) % self.buffer_size)
+        else:
+            next_obs = pick(self.next_observations, batch_inds)
         # Only use dones that are not due to timeouts
-        dones = self.dones[batch_inds, env_inds] * (1 - self.timeouts[batch_inds, env_inds])
-        rewards = self._normalize_reward(self.rewards[batch_inds, env_inds].reshape(-1, 1), env)
-        # Fancy indexing already copied the data: no second copy into torch
-        to_torch = lambda array: self.to_torch(array, copy=False)  # noqa: E731
+        dones = pick(self.dones, batch_inds) * (1 - pick(self.timeouts, batch_inds))
+        rewards = self._normalize_reward(pick(self.rewards, batch_inds).reshape(-1, 1), env)
+        # The picked arrays are already copies: no second copy into torch (on CPU, from_numpy
+        # is as_tensor at a third of the cost)
+        if self.device.type == "cpu":
+            to_torch = th.from_numpy
+        else:
+            to_torch = lambda array: self.to_torch(array, copy=False)  # noqa: E731
         discounts = None
         if self.gamma is not None:
-            discounts = self.gamma ** to_torch(self.durations[batch_inds, env_inds].reshape(-1, 1))
+            # γ ** durations, without Tensor.__rpow__'s Python wrapper (~4 µs)
+            discounts = th.pow(
+                self.gamma, to_torch(pick(self.durations, batch_inds).reshape(-1, 1))
+            )
         return MaskedReplayBufferSamples(
-            observations=to_torch(
-                self._normalize_obs(self.observations[batch_inds, env_inds], env)
-            ),
-            actions=to_torch(self.actions[batch_inds, env_inds]),
+            observations=to_torch(self._normalize_obs(pick(self.observations, batch_inds), env)),
+            actions=to_torch(pick(self.actions, batch_inds)),
             next_observations=to_torch(self._normalize_obs(next_obs, env)),
             dones=to_torch(dones.reshape(-1, 1)),
             rewards=to_torch(rewards),
             discounts=discounts,
-            penalties=to_torch(self.penalties[batch_inds, env_inds]),
-            next_penalties=to_torch(self.next_penalties[batch_inds, env_inds]),
+            penalties=to_torch(pick(self.penalties, batch_inds)),
+            next_penalties=to_torch(pick(self.next_penalties, batch_inds)),
         )
 
 
@@ -242,10 +257,9 @@ class ActionRestrictions:
         else:
             self.penalty[i] = penalty
         explore = info.get(EXPLORATION_MASK)
-        if explore is not None:
-            explore = np.asarray(explore)
         # A stricter exploration mask that leaves nothing falls back to the action mask
-        self.explore[i] = allowed if explore is None or not explore.any() else explore
+        # (count_nonzero: a third of any()'s cost on these small masks)
+        self.explore[i] = allowed if explore is None or not np.count_nonzero(explore) else explore
         return True
 
     def set_allowed(self, i: int, allowed: np.ndarray) -> None:
@@ -263,7 +277,7 @@ class ActionRestrictions:
     def _set_allowed(self, i: int, allowed: np.ndarray) -> np.ndarray:
         row = self.allowed[i]  # a view: writing it sets state i
         row[:] = allowed
-        if not row.any():
+        if not np.count_nonzero(row):
             # The env should never do this; treating the state as unrestricted keeps argmax meaningful
             row[:] = True
         return row
@@ -360,13 +374,14 @@ class MaskedDQN(DQN):
     one per episode end, target sync every 10 episodes. ``**SB3_SCHEDULES`` restores SB3's
     step-based cadence and linear ε schedule; without the env keys it then behaves like SB3's DQN.
 
-    Keyword arguments not listed below go to ``DQN`` and mean the same there (``n_steps`` is not
-    supported: the buffer's discounts are the duration discount). Their defaults are DQN's,
-    except those in ``STUDY_DEFAULTS`` (buffer_size, learning_starts, batch_size, train_freq,
-    exploration_final_eps, ``device="cpu"``), ``replay_buffer_class=MaskedReplayBuffer``, and
-    ``policy_kwargs``: net_arch [32, 32, 32] and Adam with ``fused=True`` unless it sets an
-    optimizer (same algorithm, step ~4x cheaper for these small tensors; not bit-identical to
-    the unfused one). The study's own arguments:
+    All arguments but ``policy`` and ``env`` are keywords. Those not listed below go to ``DQN``
+    and mean the same there (``n_steps`` is not supported: the buffer's discounts are the
+    duration discount). Their defaults are DQN's, except those in ``STUDY_DEFAULTS``
+    (buffer_size, learning_starts, batch_size, train_freq, exploration_final_eps,
+    ``device="cpu"``), ``replay_buffer_class=MaskedReplayBuffer``, and ``policy_kwargs``:
+    net_arch [32, 32, 32] and Adam with ``fused=True`` unless it sets an optimizer (same
+    algorithm, step ~4x cheaper for these small tensors; not bit-identical to the unfused one).
+    The study's own arguments:
 
     :param penalty: P(s, a) of a restricted action when only a bool mask is known (masks given to
         ``predict``, envs without the ``PENALTY`` info key). Finite, never inf (0·inf is NaN),
@@ -403,6 +418,7 @@ class MaskedDQN(DQN):
         self,
         policy: str | type[DQNPolicy],
         env: GymEnv | str,
+        *,
         penalty: float = 100.0,
         duration_discount: bool = True,
         gradient_step_prob: float | None = 0.05,
@@ -648,7 +664,8 @@ class MaskedDQN(DQN):
         """argmax of Q − P over the allowed actions, one per observation."""
         # Q − P already ranks restricted actions last unless Q spreads exceed the penalty;
         # the hard mask makes "never a disallowed action" hold regardless
-        scores = self._q_values(obs) - restrictions.penalty
+        fast_q = self._fast_q
+        scores = (fast_q(obs) if fast_q is not None else self._q_values(obs)) - restrictions.penalty
         return np.where(restrictions.allowed, scores, -np.inf).argmax(axis=1)
 
     def _q_values(self, obs: np.ndarray) -> np.ndarray:
@@ -691,7 +708,8 @@ class MaskedDQN(DQN):
                 following.clear(i)
                 if not dones[i]:
                     unknown.append(i)
-        self._ask_env_masks(following, unknown)
+        if unknown:
+            self._ask_env_masks(following, unknown)
 
         if self._vec_normalize_env is not None:
             new_obs_ = self._vec_normalize_env.get_original_obs()
@@ -782,8 +800,10 @@ class MaskedDQN(DQN):
             next_q_values = (
                 self.q_net_target(replay_data.next_observations) - replay_data.next_penalties
             )
-            next_q_values, _ = next_q_values.max(dim=1, keepdim=True)
-            return replay_data.rewards + (1 - replay_data.dones) * discounts * next_q_values
+            next_q_values = next_q_values.amax(dim=1, keepdim=True)
+            # th.rsub: 1 − dones without Tensor.__rsub__'s Python wrapper (~4 µs)
+            not_done = th.rsub(replay_data.dones, 1)
+            return replay_data.rewards + not_done * discounts * next_q_values
 
     def train(self, gradient_steps: int, batch_size: int = 100) -> None:
         """
@@ -809,7 +829,9 @@ class MaskedDQN(DQN):
             losses.append(loss.item())
             q_max.append(q_values.detach().amax(dim=1).mean().item())
 
-            self.policy.optimizer.zero_grad()
+            # What optimizer.zero_grad() does (set_to_none), without its profiler scope (~25 µs)
+            for param in self._policy_parameters:
+                param.grad = None
             loss.backward()
             th.nn.utils.clip_grad_norm_(self._policy_parameters, self.max_grad_norm)
             self.policy.optimizer.step()

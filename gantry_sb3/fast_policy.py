@@ -113,14 +113,17 @@ class NumpyQNetwork:
         :return: Q-values, shape (n, n_actions); a reused buffer, valid until the next call
         """
         n = obs.shape[0]
-        x, layers = self._plan(n)
-        # Copy-cast into float32 like SB3's preprocess_obs (obs.float()), without allocating
-        np.copyto(x, obs.reshape(n, -1), casting="unsafe")
-        h = x
+        x, layers = self._plans.get(n) or self._plan(n)
+        h = obs.reshape(n, -1)
+        if h.dtype != np.float32 or not h.flags.c_contiguous:
+            # Copy-cast into float32 like SB3's preprocess_obs (obs.float()), without allocating
+            np.copyto(x, h, casting="unsafe")
+            h = x
         for weight, bias, out, act in layers:
-            np.dot(h, weight, out=out)
+            # ndarray.dot is np.dot without its argument parsing (~0.15 µs a layer)
+            h.dot(weight, out)
             if bias is not None:
-                out += bias
+                np.add(out, bias, out=out)
             if act == "relu":
                 np.maximum(out, _ZERO, out=out)
             elif act == "tanh":
