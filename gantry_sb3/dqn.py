@@ -858,6 +858,8 @@ class MaskedDQN(DQN):
         and ``MaskableEvalCallback`` work). ``action_masks`` (True = allowed) of shape
         (n_actions,) or (n_envs, n_actions); without them, SB3 DQN's behaviour.
         """
+        # As SB3's policy.predict: dropout or batch norm act as in evaluation
+        self.policy.set_training_mode(False)
         vectorized = self.policy.is_vectorized_observation(observation)
         obs = np.asarray(observation).reshape((-1, *self.observation_space.shape))  # type: ignore[misc]
         n_actions = int(self.action_space.n)  # type: ignore[attr-defined]

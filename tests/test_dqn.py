@@ -452,6 +452,33 @@ def test_discrete_observations_fall_back_to_torch() -> None:
     assert action == 2
 
 
+def test_training_mode_walks_only_networks_that_depend_on_it() -> None:
+    plain = masked_dqn(RandomMaskEnv(), learning_starts=20, gradient_step_prob=0.5)
+    dropout = masked_dqn(
+        RandomMaskEnv(),
+        learning_starts=20,
+        gradient_step_prob=0.5,
+        policy_kwargs={"activation_fn": th.nn.Dropout},
+    )
+    assert not plain.policy._mode_matters and dropout.policy._mode_matters
+    for model in (plain, dropout):
+        model.learn(100)
+        assert model._n_updates > 0
+    # Dropout's modules follow every switch; the plain MLP's keep theirs (their forward
+    # ignores it), and only the policy's flag follows
+    dropout.policy.set_training_mode(True)
+    assert all(m.training for m in dropout.q_net.modules())
+    dropout.policy.set_training_mode(False)
+    assert not any(m.training for m in dropout.q_net.modules())
+    dropout.policy.set_training_mode(True)  # as train() leaves it
+    obs = np.random.default_rng(0).normal(size=(50, 6)).astype(np.float32)
+    first, _ = dropout.predict(obs, deterministic=True)
+    np.testing.assert_array_equal(first, dropout.predict(obs, deterministic=True)[0])
+    modes = [m.training for m in plain.q_net.modules()]
+    plain.policy.set_training_mode(not plain.policy.training)
+    assert [m.training for m in plain.q_net.modules()] == modes
+
+
 # -- own generators ---------------------------------------------------------------------------
 
 

@@ -9,8 +9,6 @@ start of every episode (the request loop, :class:`~gantry_sb3.sim.episode.Episod
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from gantry_sb3.sim.backend import Kind, LineBackend, MachineState
@@ -112,11 +110,8 @@ class FifoController:
             return line.ci_count > 0
         return line.machine[s] == FINISHED
 
-    def _choose_job(self, line: LineBackend, i: int, pos: int) -> tuple[int, int]:
-        """The oldest job loader i can carry out now, as (source, destination); else (-1, -1).
-
-        Sources in track order, Conveyor_In first; of jobs ready at the same time the first one.
-        """
+    def _jobs(self, line: LineBackend, i: int) -> list[tuple[int, int, float]]:
+        """(source, destination, ready since) of every job loader i can carry out now."""
         lo, hi = line.areas[i]
         # Only sources between the neighbours: a job behind a neighbour would make the two
         # loaders cross, which the track does not allow (they would push against each other).
@@ -125,22 +120,26 @@ class FifoController:
         if i < line.n_loaders - 1:
             hi = min(hi, line.occupied(i + 1)[0] - 1)
         others = [s for j, s in enumerate(self._src) if j != i]
-        ready = line.ready_since
-        best = best_dst = -1
-        best_t = math.inf
+        jobs = []
         if lo == 0 and line.ci_count > 0 and 0 not in others:
             dst = self._free_destination(line, i, 0, 0)
             if dst >= 0:
-                best, best_dst, best_t = 0, dst, ready[0]
+                jobs.append((0, dst, line.ready_since[0]))
         machine = line.machine
-        step = line.station_step
         for s in range(max(lo, 1), min(hi, line.n_stations - 2) + 1):
-            # A job no older than the best so far cannot win: its destination is not needed.
-            if machine[s] == FINISHED and ready[s] < best_t and s not in others:
-                dst = self._free_destination(line, i, step[s] + 1, s)
+            if machine[s] == FINISHED and s not in others:
+                dst = self._free_destination(line, i, line.station_step[s] + 1, s)
                 if dst >= 0:
-                    best, best_dst, best_t = s, dst, ready[s]
-        return best, best_dst
+                    jobs.append((s, dst, line.ready_since[s]))
+        return jobs
+
+    def _choose_job(self, line: LineBackend, i: int, pos: int) -> tuple[int, int]:
+        """The oldest job."""
+        jobs = self._jobs(line, i)
+        if not jobs:
+            return -1, -1
+        src, dst, _t = min(jobs, key=lambda j: j[2])
+        return src, dst
 
 
 class RandomController:
