@@ -33,7 +33,7 @@ from typing import Any
 
 import yaml
 
-from gantry_sb3.cli.sweep import episodes_to_fraction
+from gantry_sb3.cli.sweep_results import episodes_to_fraction
 from gantry_sb3.config.files import load_raw
 from gantry_sb3.learning.rundir import RunDirectory, read_metrics
 

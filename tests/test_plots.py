@@ -10,16 +10,16 @@ import pytest
 import typer
 from typer.testing import CliRunner
 
-from gantry_sb3.cli.plots import (
-    Which,
+from gantry_sb3.cli.figures import (
     delivery_intervals,
     load_training_run,
     moving_average,
-    plot_command,
     plot_training,
     run_labels,
     validate,
 )
+from gantry_sb3.cli.options import Which
+from gantry_sb3.cli.plot import plot_command
 from gantry_sb3.config.run import load_run_config
 from gantry_sb3.learning.rundir import RunDirectory
 from gantry_sb3.learning.trainer import Trainer

@@ -18,20 +18,18 @@ import yaml
 from typer.testing import CliRunner, Result
 
 from gantry_sb3 import cli
-from gantry_sb3.cli.sweep import (
+from gantry_sb3.cli.sweep import sweep_command
+from gantry_sb3.cli.sweep_results import episodes_to_fraction
+from gantry_sb3.cli.sweep_trial import (
     EVALUATION_FILE,
     FAULT_ENV,
     SWEEP_FILE,
     TUNE_METRIC,
     Validation,
-    build_trials,
-    episodes_to_fraction,
-    parse_axis,
-    parse_grid,
     run_trial,
-    sweep_command,
 )
 from gantry_sb3.config.files import ConfigError, load_preset
+from gantry_sb3.config.grid import build_trials, parse_axis, parse_grid
 from gantry_sb3.config.run import load_run_config
 from gantry_sb3.learning.rundir import RunDirectory, read_metrics
 
@@ -48,7 +46,7 @@ QUICK_VALIDATION = ["--val-episodes", "2", "--val-hours", "0.1"]
 
 
 def sweep(*args: str) -> Result:
-    """``gantry-sb3 sweep ARGS`` on an app registered the way cli.py does it."""
+    """``gantry-sb3 sweep ARGS`` on an app registered the way cli/app.py does it."""
     app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
     app.callback()(lambda: None)  # a command group, so the command is called by its name
     app.command("sweep")(sweep_command)

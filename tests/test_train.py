@@ -9,12 +9,14 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 import yaml
 
 from gantry_sb3.config.run import RunConfig, load_run_config
+from gantry_sb3.config.train_options import TrainOptions
 from gantry_sb3.learning.models import load_model
 from gantry_sb3.learning.rundir import RunDirectory
 from gantry_sb3.learning.trainer import Trainer, TrainingError
@@ -172,3 +174,93 @@ def test_other_learners_and_single_agent_write_a_run(tmp_path: Path, algo: str, 
             type(model).__name__
             == {"maskable-ppo": "MaskablePPO", "sb3-dqn": "DQN", "dqn": "MaskedDQN"}[algo]
         )
+
+
+# ---- the options of `train`, resolved without training (gantry_sb3.config.train_options) ----
+def test_agents_alone_pick_the_default_line_and_budget() -> None:
+    from gantry_sb3.config.train_options import AGENT_PRESETS, DEFAULT_EPISODES, plan_training
+
+    plan = plan_training(TrainOptions(agents=2))
+    study = load_run_config(AGENT_PRESETS[2]).training.episodes
+    assert plan.config.training.episodes == DEFAULT_EPISODES != study
+    assert plan.config.line == load_run_config(AGENT_PRESETS[2]).line
+    assert plan.run_dir == Path("runs") / f"{AGENT_PRESETS[2]}-threaded-s0"
+    assert plan.notes == (
+        f"default budget: {DEFAULT_EPISODES} episodes (the study: {study}; "
+        f"--episodes {study} for the full run)",
+    )
+    # Given episodes, or another line, keep their budget and say nothing.
+    assert plan_training(TrainOptions(agents=2, episodes=7)).config.training.episodes == 7
+    other = plan_training(TrainOptions(agents=2, preset="exp1-all-stations"))
+    assert other.config.training.episodes == load_run_config("exp1-all-stations").training.episodes
+    assert other.notes == ()
+
+
+def test_budget_scales_episodes_and_epsilon_decay() -> None:
+    from gantry_sb3.config.train_options import plan_training
+
+    base = load_run_config("exp2-restricted")
+    plan = plan_training(TrainOptions(preset="exp2-restricted", budget=0.1, seed=3, sarl=True))
+    n = round(base.training.episodes * 0.1)
+    decay = base.agent.epsilon_decay
+    assert decay is not None
+    assert plan.config.training.episodes == n
+    assert plan.config.agent.epsilon_decay == pytest.approx(decay**10)
+    assert plan.notes == (
+        f"budget 0.1: {n} episodes instead of {base.training.episodes}, "
+        f"ε decay {decay:g} -> {decay**10:.5f}",
+    )
+    assert plan.run_dir == Path("runs") / "exp2-restricted-sarl-s3"
+    # A budget above 1 adds episodes but keeps the decay.
+    longer = plan_training(TrainOptions(preset="exp2-restricted", budget=2.0)).config
+    assert (longer.training.episodes, longer.agent.epsilon_decay) == (
+        2 * base.training.episodes,
+        decay,
+    )
+
+
+def _refusal(plan: Callable[[], object]) -> str:
+    from gantry_sb3.config.files import ConfigError
+
+    with pytest.raises(ConfigError) as err:
+        plan()
+    return str(err.value)
+
+
+def test_options_that_do_not_fit_are_refused(tmp_path: Path) -> None:
+    from gantry_sb3.config.train_options import check_resume_options, plan_training
+
+    assert _refusal(lambda: plan_training(TrainOptions(agents=5))) == (
+        "no default line for 5 loaders; give --preset or --config"
+    )
+    assert _refusal(lambda: plan_training(TrainOptions(agents=3, preset="exp2-restricted"))) == (
+        "--agents 3 but the line has 2 loaders"
+    )
+    assert _refusal(
+        lambda: check_resume_options(TrainOptions(episodes=9, seed=1, overwrite=True))
+    ) == (
+        "--resume takes the run's own config (only --episodes may change); drop --seed --overwrite"
+    )
+    check_resume_options(TrainOptions(episodes=9))
+    cfg_file = tmp_path / "my-line.yaml"
+    cfg_file.write_text(Path("gantry_sb3/presets/exp2-restricted.yaml").read_text())
+    plan = plan_training(TrainOptions(config=cfg_file, mode="alternating"))
+    assert plan.run_dir == Path("runs") / "my-line-alternating-s0"
+
+
+def test_resume_keeps_the_runs_config_and_checks_the_budget(tmp_path: Path) -> None:
+    from gantry_sb3.config.train_options import resumed_config
+
+    saved = tiny()
+    stopped = {"episode": 3, "interrupted": True}
+    assert resumed_config(saved, stopped, None, tmp_path) == saved
+    assert resumed_config(saved, stopped, 9, tmp_path).training.episodes == 9
+    assert resumed_config(saved, {}, None, tmp_path) == saved  # no checkpoint yet
+    assert _refusal(lambda: resumed_config(saved, stopped, 2, tmp_path)) == (
+        "--episodes 2 is below the checkpoint's episode 3"
+    )
+    done = {"episode": saved.training.episodes, "interrupted": False}
+    assert _refusal(lambda: resumed_config(saved, done, None, tmp_path)) == (
+        f"{tmp_path} is complete ({saved.training.episodes} episodes); raise --episodes to go on"
+    )
+    assert resumed_config(saved, done, 9, tmp_path).training.episodes == 9

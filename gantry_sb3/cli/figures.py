@@ -17,8 +17,7 @@ line with failures its episodes differ from FIFO's. Runs without the chosen mode
 only the training curve (with a warning).
 
 The figures render with matplotlib's Agg canvas, never pyplot, so no display and no global
-state are touched. Heavy imports (matplotlib, torch) are made inside the functions: the CLI
-imports this module at start-up.
+state are touched. Heavy imports (matplotlib, torch) are made inside the functions.
 """
 
 from __future__ import annotations
@@ -26,12 +25,10 @@ from __future__ import annotations
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
-from enum import Enum
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import typer
 
 from gantry_sb3.config.files import ConfigError
 from gantry_sb3.learning.rundir import RunDirectory, read_metrics
@@ -39,6 +36,7 @@ from gantry_sb3.learning.rundir import RunDirectory, read_metrics
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
+    from gantry_sb3.cli.options import Which
     from gantry_sb3.config.run import RunConfig
     from gantry_sb3.sim import LineConfig
 
@@ -50,11 +48,6 @@ VALIDATION_HOURS = 2.0
 
 class MissingModelsError(ConfigError):
     """A run lacks the model zips to validate (its training curve can still be drawn)."""
-
-
-class Which(str, Enum):
-    best = "best"
-    final = "final"
 
 
 @dataclass(frozen=True)
@@ -70,7 +63,7 @@ class TrainingRun:
 
     @property
     def n_agents(self) -> int:
-        return 1 if self.config.training.sarl else len(self.config.line.loaders)
+        return self.config.n_agents
 
 
 @dataclass(frozen=True)
@@ -182,8 +175,8 @@ def _counts_by_name(names: Sequence[str], counts: Counter[int]) -> dict[str, int
 def _validate_per_loader(
     tr: TrainingRun, models: Sequence[Any], episodes: int, hours: float, seed: int
 ) -> tuple[list[float], list[Counter[int]]]:
-    from gantry_sb3.learning.evaluation import PerLoader, run_episodes
-    from gantry_sb3.wrappers import ModelCoPlayer
+    from gantry_sb3.learning.evaluation import run_episodes
+    from gantry_sb3.learning.players import ModelCoPlayer, PerLoader
 
     class CountingCoPlayer(ModelCoPlayer):
         """A greedy model co-player that also counts its local actions."""
@@ -194,8 +187,8 @@ def _validate_per_loader(
 
         def decide(self, line: Any, loader: int) -> int:
             action = super().decide(line, loader)
-            assert self._rules is not None  # set by decide
-            self.counts[self._rules.actions.to_local(action)] += 1
+            assert self.decision is not None  # set by decide
+            self.counts[self.decision.actions.to_local(action)] += 1
             return action
 
     players = [CountingCoPlayer(m, i) for i, m in enumerate(models)]
@@ -378,58 +371,3 @@ def plot_actions(name: str, counts: ActionCounts, path: Path) -> Figure:
     fig.suptitle(f"Action frequency, {name} ({counts.source})")
     fig.savefig(path, dpi=120)
     return fig
-
-
-# ---- command ----------------------------------------------------------------------------------
-def plot_command(
-    runs: Annotated[
-        list[Path],
-        typer.Argument(help="run directories (several are overlaid)", show_default=False),
-    ],
-    out: Annotated[
-        Path | None,
-        typer.Option("--out", "-o", help="output directory (default: the first run's plots/)"),
-    ] = None,
-    model: Annotated[Which, typer.Option(help="saved models to validate")] = Which.best,
-    seed: Annotated[int, typer.Option(help="seed of the validation episodes")] = 0,
-) -> None:
-    """Plot training throughput, time between deliveries and action frequencies of runs."""
-    from gantry_sb3.cli.app import fail  # here, not at the top: cli imports this module
-
-    try:
-        loaded = [load_training_run(p, n) for p, n in zip(runs, run_labels(runs), strict=True)]
-    except ConfigError as exc:
-        fail(str(exc))
-    out = out if out is not None else runs[0] / "plots"
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        fail(f"cannot create {out}: {exc.strerror or exc}")
-    written = [out / "training_throughput.png"]
-    plot_training(loaded, written[0])
-
-    validated: list[tuple[TrainingRun, Validation]] = []
-    for tr in loaded:
-        try:
-            validated.append((tr, validate(tr, model, seed)))
-        except MissingModelsError as exc:
-            typer.echo(f"warning: {exc}; skipping its delivery and action plots", err=True)
-        except ConfigError as exc:
-            fail(str(exc))
-    if validated:
-        lines: list[tuple[str, LineConfig]] = []
-        for tr, _ in validated:
-            if all(tr.config.line != line for _, line in lines):
-                lines.append((tr.name, tr.config.line))
-        references = [
-            ("FIFO" if len(lines) == 1 else f"FIFO (line of {name})", fifo_deliveries(line, seed))
-            for name, line in lines
-        ]
-        series = [(f"{tr.name} ({model.value})", v.deliveries) for tr, v in validated]
-        written.append(out / "deliveries.png")
-        plot_deliveries(series, references, written[-1], seed)
-        for tr, v in validated:
-            written.append(out / f"actions_{tr.name.replace('/', '_')}.png")
-            plot_actions(tr.name, v.actions, written[-1])
-    for p in written:
-        typer.echo(f"wrote {p}")

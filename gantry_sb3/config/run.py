@@ -16,6 +16,10 @@ from gantry_sb3.config.line import LineConfig
 # SB3 seeds numpy's legacy generator (0 .. 2**32-1) with the run's seed plus the agent's index.
 MAX_SEED = 2**31 - 1
 
+# The models every run saves per agent (agent_<i>/<name>.zip): the best moving average of
+# throughput (``training.best_window``) and the last.
+SavedModel = Literal["best", "final"]
+
 
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
@@ -80,8 +84,22 @@ class RunConfig(_Strict):
     agent: AgentConfig = AgentConfig()
     training: TrainingConfig = TrainingConfig()
 
+    @property
+    def n_agents(self) -> int:
+        """Models the run trains: one per loader, or one for the whole line (``training.sarl``)."""
+        return 1 if self.training.sarl else len(self.line.loaders)
+
     def to_yaml(self) -> str:
         return yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False)
+
+
+# The validated sections of a run config file, in file order (``description`` is free text).
+SECTION_MODELS: dict[str, type[BaseModel]] = {
+    "line": LineConfig,
+    "env": EnvConfig,
+    "agent": AgentConfig,
+    "training": TrainingConfig,
+}
 
 
 def load_run_config(
@@ -97,12 +115,7 @@ def load_run_config(
         merged.update(values)
         data[section] = merged
     sections: dict[str, Any] = {"description": str(data.get("description", ""))}
-    for name, model in (
-        ("line", LineConfig),
-        ("env", EnvConfig),
-        ("agent", AgentConfig),
-        ("training", TrainingConfig),
-    ):
+    for name, model in SECTION_MODELS.items():
         sections[name] = validate_section(model, data, name, origin)
         _require_finite(sections[name].model_dump(), name, origin)
     return RunConfig(**sections)

@@ -1,0 +1,165 @@
+"""``gantry-sb3 evaluate``: saved models validated greedily next to FIFO, the heuristic, a
+random masked policy and the upper bound, on the same seeds."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Any
+
+import typer
+
+from gantry_sb3.cli.options import (
+    ConfigOpt,
+    JsonOpt,
+    PresetOpt,
+    Which,
+    check_hours,
+    check_seed,
+    fail,
+)
+from gantry_sb3.config.files import ConfigError
+
+if TYPE_CHECKING:
+    from gantry_sb3.learning.rundir import RunDirectory
+
+
+def evaluate_command(
+    run_dir: Annotated[
+        Path | None, typer.Argument(help="a run directory written by `train`")
+    ] = None,
+    agent: Annotated[
+        list[Path] | None,
+        typer.Option("--agent", help="a model zip, once per loader (left to right)"),
+    ] = None,
+    model: Annotated[Which, typer.Option(help="which saved model of the run")] = Which.best,
+    episodes: Annotated[int, typer.Option(min=1)] = 100,
+    hours: Annotated[float, typer.Option(min=0.001, help="simulated hours per episode")] = 2.0,
+    seed: Annotated[int, typer.Option(help="episodes use seeds seed, seed+1, ...")] = 10_000,
+    preset: PresetOpt = None,
+    config: ConfigOpt = None,
+    json_out: JsonOpt = False,
+) -> None:
+    """Validate saved models greedily (masks applied) against FIFO, heuristic, random and the bound."""
+    from gantry_sb3.config.files import DEFAULT_PRESET
+    from gantry_sb3.config.run import load_run_config, run_config_from_file
+    from gantry_sb3.learning.evaluation import (
+        MaskedRandom,
+        check_spaces,
+        evaluate_agents,
+        load_agent,
+        run_episodes,
+    )
+    from gantry_sb3.learning.rundir import RunDirectory
+    from gantry_sb3.sim import FifoController, HeuristicController
+    from gantry_sb3.sim.bound import throughput_bound
+
+    check_hours(hours)
+    check_seed(seed)
+    try:
+        if run_dir is None and not agent:
+            fail("give a run directory or --agent zips (one per loader)")
+        if run_dir is not None and agent:
+            fail("give a run directory or --agent zips (one per loader), not both")
+        run = None
+        line_source = str(config) if config is not None else f"preset {preset or DEFAULT_PRESET}"
+        own_line = False
+        if run_dir is not None:
+            run = RunDirectory(run_dir)
+            if not run.config_path.is_file():
+                fail(f"{run_dir} is not a run directory (no config.yaml)")
+            cfg = run_config_from_file(run.config_path)
+            indices = run.agent_indices()
+            paths = [run.model_path(i, model.value) for i in indices]
+            if not paths or not any(p.is_file() for p in paths):
+                fail(f"{run_dir} has no {model.value} models (agent_<i>/{model.value}.zip)")
+            sarl = cfg.training.sarl
+            own_line = True
+            if preset is not None or config is not None:  # the run's agents on another line
+                other = load_run_config(preset, config).line
+                own_line = other == cfg.line
+                cfg = cfg.model_copy(update={"line": other})
+            else:
+                line_source = str(run.config_path)
+        else:
+            paths = list(agent or [])
+            sarl = False
+            cfg = load_run_config(preset, config)
+        models = [load_agent(p) for p in paths]
+        if run_dir is None and len(models) == 1 and len(cfg.line.loaders) > 1:
+            sarl = True  # one zip for several loaders: a single-agent (global view) model
+        check_spaces(models, cfg.line, cfg.env, sarl)
+    except ConfigError as exc:
+        fail(str(exc))
+    kw = {"episodes": episodes, "hours": hours, "seed": seed}
+    learned = evaluate_agents(models, cfg.line, cfg.env, sarl, **kw)
+    fifo = run_episodes(cfg.line, FifoController(), **kw)
+    heuristic = run_episodes(cfg.line, HeuristicController(), **kw)
+    random = run_episodes(cfg.line, MaskedRandom(cfg.env, seed), **kw)
+    bound = throughput_bound(cfg.line, hours * 3600.0)
+    out = {
+        "models": [str(p) for p in paths],
+        "model": model.value if run_dir is not None else "given",
+        "line": line_source,
+        "own_line": own_line,
+        "episodes": episodes,
+        "hours": hours,
+        "seed": seed,
+        **learned.as_dict(),
+        "fifo_throughput_per_hour": fifo.throughput_per_hour.as_dict(),
+        "heuristic_throughput_per_hour": heuristic.throughput_per_hour.as_dict(),
+        "random_throughput_per_hour": random.throughput_per_hour.as_dict(),
+        "upper_bound_per_hour": bound.per_hour,
+    }
+    saved = _save_evaluation(run, model.value, out) if run is not None else None
+    if json_out:
+        typer.echo(json.dumps({**out, "saved_to": saved[0] if saved else None}))
+        return
+    typer.echo(
+        f"{len(models)} model(s), {episodes} episode(s) of {hours:g} h, seeds {seed}..{seed + episodes - 1}"
+    )
+    typer.echo(f"learned    {learned.throughput_per_hour} parts/h")
+    for i, (a, inv, blk) in enumerate(
+        zip(
+            learned.actions_per_hour,
+            learned.invalid_per_hour,
+            learned.blocked_fraction,
+            strict=True,
+        )
+    ):
+        typer.echo(
+            f"  loader {i + 1}: {a:.0f} actions/h, {inv:.1f} invalid/h, blocked {100 * blk:.1f}% of the time"
+        )
+    typer.echo(f"fifo       {fifo.throughput_per_hour}")
+    typer.echo(f"heuristic  {heuristic.throughput_per_hour}")
+    typer.echo(f"random     {random.throughput_per_hour} (masked)")
+    typer.echo(f"bound      {bound.per_hour:.1f} ({bound.binding})")
+    if saved is not None:
+        typer.echo(saved[1])
+
+
+def _save_evaluation(run: RunDirectory, model: str, out: dict[str, Any]) -> tuple[str | None, str]:
+    """Keep the run's validation: ``evaluation_<model>.json`` holds its own-line evaluation
+    covering the most simulated time (episodes x hours; the newest among equals).
+
+    Evaluations on another line, and shorter ones, are reported but not saved. A file without
+    ``own_line`` (older versions wrote every evaluation there, on any line) is replaced.
+    Returns the path written (or None) and a sentence saying what happened.
+    """
+    from gantry_sb3.learning.rundir import atomic_write_text
+
+    path = run.root / f"evaluation_{model}.json"
+    if not out["own_line"]:
+        return None, f"not saved into the run: {out['line']} is not the run's line"
+    try:
+        old = json.loads(path.read_text())
+        old_hours = float(old["episodes"]) * float(old["hours"]) if old["own_line"] else 0.0
+    except (OSError, ValueError, KeyError, TypeError):  # none yet, or unreadable: replace it
+        old_hours = 0.0
+    if out["episodes"] * out["hours"] < old_hours:
+        return None, (
+            f"not saved: {path} holds a longer validation "
+            f"({old['episodes']} episodes of {old['hours']:g} h)"
+        )
+    atomic_write_text(path, json.dumps(out, indent=2))
+    return str(path), f"saved {path}"

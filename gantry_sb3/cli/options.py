@@ -1,0 +1,67 @@
+"""What the commands share: the one-line error, the common options and their checks.
+
+Every command module imports this one and nothing imports the command modules but
+:mod:`gantry_sb3.cli.app`, so the CLI has no import cycle.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from enum import Enum
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, NoReturn, get_args
+
+import typer
+
+from gantry_sb3.config.files import ConfigError
+from gantry_sb3.config.run import SavedModel
+
+if TYPE_CHECKING:
+    from gantry_sb3.config.line import LineConfig
+
+
+def fail(message: str, code: int = 2) -> NoReturn:
+    """A one-line error on stderr and a non-zero exit, instead of a traceback."""
+    typer.echo(f"error: {message}", err=True)
+    raise typer.Exit(code)
+
+
+def choice_enum(name: str, values: Iterable[str]) -> type[Enum]:
+    """A str enum for typer's choices, made from where the values are defined (a config
+    ``Literal``, a table of controllers), so the two cannot drift apart; ``a-b`` is member ``a_b``."""
+    return Enum(name, [(v.replace("-", "_"), v) for v in values], type=str)  # type: ignore[return-value]
+
+
+Which = choice_enum("Which", get_args(SavedModel))  # a run's saved models: best, final
+
+PresetOpt = Annotated[
+    str | None, typer.Option("--preset", "-p", help="preset name (see `presets`)")
+]
+ConfigOpt = Annotated[Path | None, typer.Option("--config", "-c", help="YAML config file")]
+JsonOpt = Annotated[bool, typer.Option("--json", help="print one JSON object")]
+# A sweep's base, which its --grid values change.
+BasePresetOpt = Annotated[
+    str | None, typer.Option("--preset", "-p", help="base preset (see `presets`)")
+]
+BaseConfigOpt = Annotated[Path | None, typer.Option("--config", "-c", help="base YAML config file")]
+
+
+def line_config(preset: str | None, config: Path | None) -> LineConfig:
+    """The line of a preset or file, validated with the file's other sections, as `train` does."""
+    from gantry_sb3.config.run import load_run_config
+
+    try:
+        return load_run_config(preset, config).line
+    except ConfigError as exc:
+        fail(str(exc))
+
+
+def check_hours(hours: float) -> None:
+    if not math.isfinite(hours):
+        fail(f"--hours must be a finite number of hours, got {hours}")
+
+
+def check_seed(seed: int) -> None:
+    if seed < 0:  # numpy's seed sequences take no negative entropy
+        fail(f"--seed must be 0 or more, got {seed}")
