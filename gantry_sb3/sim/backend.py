@@ -56,25 +56,21 @@ class RewardType(IntEnum):
 
 @dataclass(frozen=True)
 class ActionSpace:
-    """Global action ids of a line with ``n_stations`` stations."""
+    """Global action ids of a line with ``n_stations`` stations.
+
+    The ids are plain attributes, not properties: controllers read them on every decision.
+    """
 
     n_stations: int
+    load: int = field(init=False)
+    unload: int = field(init=False)
+    wait: int = field(init=False)
+    n: int = field(init=False)  # number of actions
 
-    @property
-    def load(self) -> int:
-        return self.n_stations
-
-    @property
-    def unload(self) -> int:
-        return self.n_stations + 1
-
-    @property
-    def wait(self) -> int:
-        return self.n_stations + 2
-
-    @property
-    def n(self) -> int:
-        return self.n_stations + 3
+    def __post_init__(self) -> None:
+        n = self.n_stations
+        for name, value in (("load", n), ("unload", n + 1), ("wait", n + 2), ("n", n + 3)):
+            object.__setattr__(self, name, value)  # frozen: set once, here
 
     def kind(self, action: int) -> Kind:
         if 0 <= action < self.n_stations:

@@ -9,6 +9,8 @@ start of every episode (the request loop, :class:`~gantry_sb3.sim.episode.Episod
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from gantry_sb3.sim.backend import Kind, LineBackend, MachineState
@@ -47,7 +49,7 @@ class FifoController:
         last = line.n_stations - 1
         if step == line.n_steps:
             return last if hi == last else -1
-        best, best_d = -1, 1e18
+        best, best_d = -1, math.inf
         reserved = self._dst
         machine = line.machine
         for s in line.step_stations[step]:
@@ -110,8 +112,11 @@ class FifoController:
             return line.ci_count > 0
         return line.machine[s] == FINISHED
 
-    def _jobs(self, line: LineBackend, i: int) -> list[tuple[int, int, float]]:
-        """(source, destination, ready since) of every job loader i can carry out now."""
+    def _choose_job(self, line: LineBackend, i: int, pos: int) -> tuple[int, int]:
+        """The oldest job loader i can carry out now, as (source, destination); else (-1, -1).
+
+        Sources in track order, Conveyor_In first; of jobs ready at the same time the first one.
+        """
         lo, hi = line.areas[i]
         # Only sources between the neighbours: a job behind a neighbour would make the two
         # loaders cross, which the track does not allow (they would push against each other).
@@ -120,26 +125,22 @@ class FifoController:
         if i < line.n_loaders - 1:
             hi = min(hi, line.occupied(i + 1)[0] - 1)
         others = [s for j, s in enumerate(self._src) if j != i]
-        jobs = []
+        ready = line.ready_since
+        best = best_dst = -1
+        best_t = math.inf
         if lo == 0 and line.ci_count > 0 and 0 not in others:
             dst = self._free_destination(line, i, 0, 0)
             if dst >= 0:
-                jobs.append((0, dst, line.ready_since[0]))
+                best, best_dst, best_t = 0, dst, ready[0]
         machine = line.machine
+        step = line.station_step
         for s in range(max(lo, 1), min(hi, line.n_stations - 2) + 1):
-            if machine[s] == FINISHED and s not in others:
-                dst = self._free_destination(line, i, line.station_step[s] + 1, s)
+            # A job no older than the best so far cannot win: its destination is not needed.
+            if machine[s] == FINISHED and ready[s] < best_t and s not in others:
+                dst = self._free_destination(line, i, step[s] + 1, s)
                 if dst >= 0:
-                    jobs.append((s, dst, line.ready_since[s]))
-        return jobs
-
-    def _choose_job(self, line: LineBackend, i: int, pos: int) -> tuple[int, int]:
-        """The oldest job."""
-        jobs = self._jobs(line, i)
-        if not jobs:
-            return -1, -1
-        src, dst, _t = min(jobs, key=lambda j: j[2])
-        return src, dst
+                    best, best_dst, best_t = s, dst, ready[s]
+        return best, best_dst
 
 
 class RandomController:
@@ -174,7 +175,7 @@ class HeuristicController(FifoController):
             return way
         lo, hi = line.areas[i]
         others = [s for j, s in enumerate(self._src) if j != i]
-        best, best_t = -1, 1e18
+        best, best_t = -1, math.inf
         for s in range(max(lo, 1), min(hi, line.n_stations - 2) + 1):
             if line.machine[s] != PROCESSING or s in others:
                 continue

@@ -69,6 +69,7 @@ _KIND_NAMES = tuple(kind.name.lower() for kind in (DRIVE, LOAD, UNLOAD, WAIT))  
 
 _heappush = heapq.heappush
 _heappop = heapq.heappop
+_tuple_new = tuple.__new__  # builds a Completion without its Python-level __new__ (per request)
 
 
 def index_of(value: object, size: int, what: str) -> int:
@@ -153,10 +154,10 @@ class _Loader:
 
     def report(self, now: float) -> Completion:
         """What the loader's completed action achieved, as handed over with its request."""
-        return Completion(
+        return _tuple_new(Completion, (
             self.action, self.kind, now - self.t_start, self.was_blocked, self.rtype, self.rstep,
             now - self.last_request, self.valid,
-        )  # fmt: skip
+        ))  # fmt: skip
 
 
 # An event on the heap: (time, sequence number, handler, a, b). The handler is a plain function
@@ -337,7 +338,8 @@ class Line:
             seconds = cfg.load_time if is_load else cfg.unload_time
             self._push(now + seconds, Line._on_done, i, ld.token)
         self._counts[i][ld.kind] += 1
-        self._loader_changed(i)
+        if self._n_waiting or self._n_blocked:  # else no one to tell
+            self._loader_changed(i)
 
     def run(self, controller: Controller, until: float) -> LineStats:
         """Run the current episode to ``until`` seconds with one controller for every loader.
