@@ -75,8 +75,11 @@ def compare(a: Path, b: Path) -> int:
     sim_a = json.loads((a / "simulate.json").read_text())
     sim_b = json.loads((b / "simulate.json").read_text())
     for key in sorted(set(sim_a) | set(sim_b)):
-        if sim_a.get(key) != sim_b.get(key):
-            diffs.append(f"simulate {key}: {sim_a.get(key)} != {sim_b.get(key)}")
+        a, b = sim_a.get(key), sim_b.get(key)
+        if isinstance(a, dict) and isinstance(b, dict):
+            b = {k: v for k, v in b.items() if k in a}  # fields added since are no difference
+        if a != b:
+            diffs.append(f"simulate {key}: {a} != {b}")
     for mode in MODES:
         rows_a = _metrics(a / f"train-{mode}" / "metrics.csv")
         rows_b = _metrics(b / f"train-{mode}" / "metrics.csv")

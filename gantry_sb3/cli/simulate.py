@@ -15,6 +15,7 @@ from gantry_sb3.cli.options import (
     check_hours,
     check_seed,
     choice_enum,
+    fail,
     line_config,
 )
 
@@ -22,31 +23,41 @@ if TYPE_CHECKING:
     from gantry_sb3.sim import Controller
 
 
-# The controllers by name, each built from its episode's seed (imported when used: the CLI
-# starts without the simulator).
-def _fifo(seed: int) -> Controller:
+# The controllers by name, each built from its episode's seed and the planner's options
+# (imported when used: the CLI starts without the simulator).
+def _fifo(seed: int, horizon: float, samples: int) -> Controller:
     from gantry_sb3.sim import FifoController
 
     return FifoController()
 
 
-def _heuristic(seed: int) -> Controller:
+def _heuristic(seed: int, horizon: float, samples: int) -> Controller:
     from gantry_sb3.sim import HeuristicController
 
     return HeuristicController()
 
 
-def _random(seed: int) -> Controller:
+def _random(seed: int, horizon: float, samples: int) -> Controller:
     from gantry_sb3.sim import RandomController
 
     return RandomController(seed)
 
 
-CONTROLLERS: dict[str, Callable[[int], Controller]] = {
+def _rollout(seed: int, horizon: float, samples: int) -> Controller:
+    from gantry_sb3.sim.planner import RolloutPlanner
+
+    return RolloutPlanner(horizon=horizon, samples=samples, seed=seed)
+
+
+CONTROLLERS: dict[str, Callable[[int, float, int], Controller]] = {
     "fifo": _fifo,
     "heuristic": _heuristic,
     "random": _random,
+    "rollout": _rollout,
 }
+# The planner's defaults (gantry_sb3.sim.planner.RolloutPlanner), without importing it here.
+DEFAULT_HORIZON = 120.0
+DEFAULT_SAMPLES = 2
 Policy = choice_enum("Policy", CONTROLLERS)
 
 
@@ -57,25 +68,36 @@ def simulate_command(
     hours: Annotated[float, typer.Option(min=0.001, help="simulated hours per episode")] = 2.0,
     episodes: Annotated[int, typer.Option(min=1)] = 10,
     seed: int = 0,
+    horizon: Annotated[
+        float, typer.Option(help="rollout: simulated seconds each look-ahead plays")
+    ] = DEFAULT_HORIZON,
+    samples: Annotated[
+        int, typer.Option(min=1, help="rollout: sampled futures per action on a stochastic line")
+    ] = DEFAULT_SAMPLES,
     json_out: JsonOpt = False,
 ) -> None:
-    """Run a hand-written controller on a line and report throughput."""
-    from gantry_sb3.sim import Line
+    """Run a hand-written controller or the look-ahead planner on a line and report throughput."""
+    from gantry_sb3.sim import make_line, run_episode
+    from gantry_sb3.sim.bound import throughput_bound
     from gantry_sb3.sim.stats import summarize
 
     check_hours(hours)
     check_seed(seed)
+    if not 0 <= horizon < float("inf"):
+        fail(f"--horizon must be a finite number of seconds >= 0, got {horizon}")
     cfg = line_config(preset, config)
-    line = Line(cfg, seed=seed)
+    line = make_line(cfg, seed=seed)
     results = []
     for ep in range(episodes):
         line.reset(seed + ep)
-        results.append(line.run(CONTROLLERS[policy.value](seed + ep), until=hours * 3600.0))
+        controller = CONTROLLERS[policy.value](seed + ep, horizon, samples)
+        results.append(run_episode(line, controller, until=hours * 3600.0))
     tput = summarize([r.throughput_per_hour for r in results])
     finished = summarize([float(r.finished) for r in results])
     per_loader = [
         summarize([r.actions_per_hour[i] for r in results]).mean for i in range(line.n_loaders)
     ]
+    bound = throughput_bound(cfg, hours * 3600.0)
     if json_out:
         out = {
             "policy": policy.value,
@@ -92,13 +114,19 @@ def simulate_command(
             "blocked_seconds_per_episode": [
                 sum(r.blocked_time[i] for r in results) / episodes for i in range(line.n_loaders)
             ],
+            "bound_per_hour": bound.per_hour,
+            "percent_of_bound": bound.percent(tput.mean),
         }
+        if policy.value == "rollout":
+            out.update(horizon=horizon, samples=samples)
         typer.echo(json.dumps(out))
         return
     typer.echo(
         f"policy {policy.value}, {episodes} episode(s) of {hours:g} h, seeds {seed}..{seed + episodes - 1}"
     )
-    typer.echo(f"throughput/h   {tput}")
+    typer.echo(
+        f"throughput/h   {tput}  ({bound.percent(tput.mean):.1f}% of the bound {bound.per_hour:.1f})"
+    )
     typer.echo(f"finished parts {finished}")
     for i, a in enumerate(per_loader):
         typer.echo(f"loader {i + 1}: {a:.0f} actions/h")

@@ -95,6 +95,13 @@ def index_of(value: object, size: int, what: str) -> int:
     return value
 
 
+# Set in __init__ and never changed: a clone shares them.
+_LAYOUT_ATTRIBUTES = frozenset(
+    ("config", "layout", "station_names", "station_step", "step_stations", "_position", "areas",
+     "actions", "_proc_time")
+)  # fmt: skip
+
+
 class _Loader:
     __slots__ = (
         "action",
@@ -124,6 +131,12 @@ class _Loader:
         "valid",
         "was_blocked",
     )  # fmt: skip
+
+    def copy(self) -> _Loader:
+        new = object.__new__(_Loader)
+        for name in _Loader.__slots__:
+            setattr(new, name, getattr(self, name))
+        return new
 
     def __init__(self, index: int, pos: int, area: tuple[int, int]) -> None:
         self.index = index
@@ -200,13 +213,7 @@ class Line:
             seed = self._seed
         else:
             self._seed = seed
-        ss = np.random.SeedSequence(seed)
-        # Separate streams, so that one source's randomness does not shift another's when the
-        # decisions differ (common random numbers across controllers).
-        arr, proc, fail = ss.spawn(3)
-        self._rng_arrival = np.random.default_rng(arr)
-        self._rng_proc = np.random.default_rng(proc)
-        self._rng_fail = np.random.default_rng(fail)
+        self._seed_streams(seed)
         cfg = self.config
         n = self.n_stations
         self.time = 0.0
@@ -241,6 +248,46 @@ class Line:
         self._n_waiting = 0  # loaders in a wait that has not ended
         self._n_blocked = 0  # loaders blocked by a neighbour
         self._push(0.0, Line._on_arrival, 0, 0)
+
+    def _seed_streams(self, seed: int | None) -> None:
+        # Separate streams, so that one source's randomness does not shift another's when the
+        # decisions differ (common random numbers across controllers).
+        arr, proc, fail = np.random.SeedSequence(seed).spawn(3)
+        self._rng_arrival = np.random.default_rng(arr)
+        self._rng_proc = np.random.default_rng(proc)
+        self._rng_fail = np.random.default_rng(fail)
+
+    def clone(self, seed: int | None = None) -> Line:
+        """An independent copy of the whole state, for looking ahead without touching this line.
+
+        ``seed`` None copies the random streams too: the copy has exactly this line's future.
+        With a seed the streams are drawn afresh from it: a sampled future, which cannot peek at
+        the real one (what is already drawn, such as a running machine's end, stays).
+        """
+        new = object.__new__(Line)
+        state = new.__dict__
+        shared = _LAYOUT_ATTRIBUTES
+        for name, value in self.__dict__.items():
+            if name in shared:
+                pass
+            elif isinstance(value, list):
+                first = value[0] if value else None
+                if isinstance(first, list):
+                    value = [list(v) for v in value]
+                elif isinstance(first, _Loader):
+                    value = [ld.copy() for ld in value]
+                else:
+                    value = list(value)
+            elif isinstance(value, deque):
+                value = deque(value)
+            elif isinstance(value, np.random.Generator):
+                bits = type(value.bit_generator)()
+                bits.state = value.bit_generator.state  # 4x cheaper than deepcopy
+                value = np.random.Generator(bits)
+            state[name] = value
+        if seed is not None:
+            new._seed_streams(seed)
+        return new
 
     def next_request(self, until: float = math.inf) -> int:
         """Advance to the next request before ``until`` and return the requesting loader.

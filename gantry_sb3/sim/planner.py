@@ -1,0 +1,143 @@
+"""A look-ahead planner: the peer an operations-research user would try before RL.
+
+At each request, :class:`RolloutPlanner` tries every action the simulator would carry out for
+the requesting loader (plus wait): it forks the line (:meth:`~gantry_sb3.sim.line.Line.clone`),
+starts the action on the fork, lets a base policy (the heuristic) decide for every loader for
+``horizon`` simulated seconds, and scores the outcome by parts finished plus the progress of the
+workpieces in the line. The best score wins; the base policy's own choice wins every tie, so at
+horizon 0 the planner *is* the base policy.
+
+On a stochastic line (random arrivals or processing times, failures) the forks must not peek at
+the line's real future: each candidate is scored on ``samples`` futures whose random streams are
+drawn afresh from the planner's own seeded generator (the same futures for every candidate, so
+candidates are compared on common random numbers). What the line has already drawn, such as the
+end of a running machine's processing, is known to the forks, as it is to the heuristic.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Callable
+
+import numpy as np
+
+from gantry_sb3.sim.backend import MachineState
+from gantry_sb3.sim.controllers import FifoController, HeuristicController
+from gantry_sb3.sim.episode import Episode
+from gantry_sb3.sim.line import Line
+
+PROCESSING, FINISHED = MachineState.PROCESSING, MachineState.FINISHED
+
+
+def line_value(line: Line) -> float:
+    """Parts finished, plus each workpiece's share of the work already done on it.
+
+    A workpiece counts ``k / (K + 1)`` after k of the line's K steps, plus the share of the
+    processing done while a machine works on it (delivery is the last of the K + 1 stages).
+    """
+    stages = line.n_steps + 1
+    done = 0.0
+    for i in range(line.n_loaders):
+        g = line.gripper(i)
+        if g >= 0:
+            done += g
+    machine = line.machine
+    steps = line.station_step
+    proc = line.layout.config.step_processing_times
+    for s in range(1, line.n_stations - 1):
+        state = machine[s]
+        if state == PROCESSING:
+            # the share of the processing done so far (a failure's repair aside)
+            left = (line.expected_finish[s] - line.time) / proc[steps[s]]
+            done += steps[s] + min(max(1.0 - left, 0.0), 1.0)
+        elif state == FINISHED:
+            done += steps[s] + 1
+    return line.finished + done / stages
+
+
+class RolloutPlanner:
+    """Pick, at each request, the action whose forked future under the base policy scores best.
+
+    :param horizon: simulated seconds each fork looks ahead (0: the base policy itself)
+    :param samples: sampled futures per candidate on a stochastic line (K); 1 on a deterministic one
+    :param seed: seeds the sampled futures, so a run is deterministic for a seed
+    :param base: builds the base policy (default the heuristic)
+    """
+
+    def __init__(
+        self,
+        horizon: float = 120.0,
+        samples: int = 2,
+        seed: int = 0,
+        base: Callable[[], FifoController] = HeuristicController,
+    ) -> None:
+        if not horizon >= 0 or horizon == float("inf"):
+            raise ValueError(f"horizon must be a finite number of seconds >= 0, got {horizon}")
+        if samples < 1:
+            raise ValueError(f"samples must be at least 1, got {samples}")
+        self.horizon = float(horizon)
+        self.samples = int(samples)
+        self.seed = seed
+        self._make_base = base
+        self._base = base()
+        self._rng = np.random.default_rng(seed)
+        self._stochastic = False
+        self.rollouts = 0  # forks played, for the benchmark's cost figures
+
+    def reset(self, line: Line) -> None:
+        self._base = self._make_base()
+        self._base.reset(line)
+        self._rng = np.random.default_rng(self.seed)
+        cfg = line.layout.config
+        self._stochastic = (
+            isinstance(cfg.arrival_interval, tuple)
+            or cfg.processing_spread > 0
+            or cfg.failures.enabled
+        )
+
+    def decide(self, line: Line, loader: int) -> int:
+        # The base policy decides on every request, so its bookkeeping (reservations) follows
+        # the line as it would on its own, and its choice is the default.
+        if self.horizon <= 0:
+            return self._base.decide(line, loader)
+        before = copy.deepcopy(self._base)  # alternatives are played without its new plan
+        choice = self._base.decide(line, loader)
+        candidates = [a for a in range(line.actions.n) if line.is_valid(loader, a)]
+        if len(candidates) <= 1:
+            return choice
+        seeds: list[int | None] = [None]
+        if self._stochastic:
+            seeds = [int(s) for s in self._rng.integers(2**63, size=self.samples)]
+        best, best_score = choice, self._score(line, loader, choice, seeds, self._base)
+        for action in candidates:
+            if action == choice:
+                continue
+            score = self._score(line, loader, action, seeds, before)
+            if score > best_score:
+                best, best_score = action, score
+        if best != choice:
+            # Go on as the winning fork did: with the base policy's bookkeeping from before its
+            # own choice, so the line's future is the one that was scored.
+            self._base = before
+        return best
+
+    def _score(
+        self,
+        line: Line,
+        loader: int,
+        action: int,
+        seeds: list[int | None],
+        base: FifoController,
+    ) -> float:
+        total = 0.0
+        for seed in seeds:
+            fork = line.clone(seed)
+            fork.apply(loader, action)
+            player = copy.deepcopy(base)
+            Episode(fork, line.time + self.horizon, [player] * line.n_loaders).next_decision()
+            end = line.time + self.horizon
+            # Earlier deliveries are worth more: a delivery at the fork's start counts twice.
+            early = sum(end - t for t in fork.deliveries[line.finished :]) / self.horizon
+            total += line_value(fork) + early
+            self.rollouts += 1
+        return total / len(seeds)
