@@ -31,7 +31,7 @@ from gymnasium import spaces
 from stable_baselines3 import DQN
 from stable_baselines3.common.vec_env import VecEnv
 
-from gantry_sb3.dqn import SB3_SCHEDULES, ActionRestrictions, MaskedDQN
+from gantry_sb3.learning.dqn import SB3_SCHEDULES, ActionRestrictions, MaskedDQN
 
 N_ACTIONS = 8
 OBS_DIM = 24

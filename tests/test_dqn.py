@@ -24,14 +24,14 @@ from stable_baselines3.common.logger import configure
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
-from gantry_sb3.dqn import (
+from gantry_sb3.learning.dqn import (
     SB3_SCHEDULES,
     MaskedDQN,
     MaskedDQNPolicy,
     MaskedReplayBuffer,
     MaskedReplayBufferSamples,
 )
-from gantry_sb3.fast_policy import NumpyQNetwork
+from gantry_sb3.learning.fast_policy import NumpyQNetwork
 
 th.set_num_threads(1)
 

@@ -38,9 +38,8 @@ LAYER_PACKAGES = {
     "gantry_sb3.wrappers": "wrappers",
     "gantry_sb3.learning": "learning",
     "gantry_sb3.cli": "cli",
-    # The DQN is moving into gantry_sb3/learning/ (issue 14); until then these two are learning.
+    # The module path zips saved before the learning/ layout name for MaskedDQN.
     "gantry_sb3.dqn": "learning",
-    "gantry_sb3.fast_policy": "learning",
 }
 FORBIDDEN = {  # third-party packages a layer must not import
     "config": ("gymnasium", "pettingzoo", "stable_baselines3", "sb3_contrib", "torch"),

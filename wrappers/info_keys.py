@@ -2,7 +2,7 @@
 The info keys through which an env tells a learner about action restrictions and durations.
 
 The contract between the envs (``AgentView``, ``GlobalView``, the PettingZoo env) and
-``gantry_sb3.dqn.MaskedDQN``; every key is optional, and an env without them is a plain
+``gantry_sb3.learning.dqn.MaskedDQN``; every key is optional, and an env without them is a plain
 Gymnasium env (MaskedDQN then behaves like SB3's DQN). All of them describe the state the info
 comes with: the first state in ``reset`` infos, the state reached in ``step`` infos (for the
 last step of an episode, the terminal state, not the next episode's first one).

@@ -25,7 +25,8 @@ from gantry_sb3.wrappers.restrictions import ActionRules
 
 # Which algorithm saved a zip, from the module of its policy class.
 _POLICY_MODULES = {
-    "gantry_sb3.dqn": "dqn",
+    "gantry_sb3.learning.dqn": "dqn",
+    "gantry_sb3.dqn": "dqn",  # zips saved before the learning/ layout
     "stable_baselines3.dqn.policies": "sb3-dqn",
     "sb3_contrib.common.maskable.policies": "maskable-ppo",
 }

@@ -10,7 +10,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.vec_env import VecEnv
 
 from gantry_sb3.config.run import AgentConfig
-from gantry_sb3.dqn import MaskedDQN
+from gantry_sb3.learning.dqn import MaskedDQN
 
 # Plain DQN has no episode-based target sync: steps between syncs, about ten episodes' worth.
 SB3_DQN_TARGET_UPDATE_STEPS = 5_000
