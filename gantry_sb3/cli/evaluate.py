@@ -38,6 +38,13 @@ def evaluate_command(
     seed: Annotated[int, typer.Option(help="episodes use seeds seed, seed+1, ...")] = 10_000,
     preset: PresetOpt = None,
     config: ConfigOpt = None,
+    rollout: Annotated[
+        bool,
+        typer.Option(
+            "--rollout",
+            help="also the look-ahead planner as a baseline (default horizon; ~10-60 s per 2 h episode)",
+        ),
+    ] = False,
     json_out: JsonOpt = False,
 ) -> None:
     """Validate saved models greedily (masks applied) against FIFO, heuristic, random and the bound."""
@@ -96,6 +103,11 @@ def evaluate_command(
     fifo = run_episodes(cfg.line, FifoController(), **kw)
     heuristic = run_episodes(cfg.line, HeuristicController(), **kw)
     random = run_episodes(cfg.line, MaskedRandom(cfg.env, seed), **kw)
+    planner = None
+    if rollout:
+        from gantry_sb3.sim.planner import RolloutPlanner
+
+        planner = run_episodes(cfg.line, RolloutPlanner(seed=seed), **kw)
     bound = throughput_bound(cfg.line, hours * 3600.0)
     out = {
         "models": [str(p) for p in paths],
@@ -110,7 +122,15 @@ def evaluate_command(
         "heuristic_throughput_per_hour": heuristic.throughput_per_hour.as_dict(),
         "random_throughput_per_hour": random.throughput_per_hour.as_dict(),
         "upper_bound_per_hour": bound.per_hour,
+        "percent_of_bound": {
+            "learned": bound.percent(learned.throughput_per_hour.mean),
+            "fifo": bound.percent(fifo.throughput_per_hour.mean),
+            "heuristic": bound.percent(heuristic.throughput_per_hour.mean),
+        },
     }
+    if planner is not None:
+        out["rollout_throughput_per_hour"] = planner.throughput_per_hour.as_dict()
+        out["percent_of_bound"]["rollout"] = bound.percent(planner.throughput_per_hour.mean)
     saved = _save_evaluation(run, model.value, out) if run is not None else None
     if json_out:
         typer.echo(json.dumps({**out, "saved_to": saved[0] if saved else None}))
@@ -118,7 +138,13 @@ def evaluate_command(
     typer.echo(
         f"{len(models)} model(s), {episodes} episode(s) of {hours:g} h, seeds {seed}..{seed + episodes - 1}"
     )
-    typer.echo(f"learned    {learned.throughput_per_hour} parts/h")
+
+    def of_bound(summary: Any) -> str:
+        return f"  ({bound.percent(summary.mean):.1f}% of the bound)"
+
+    typer.echo(
+        f"learned    {learned.throughput_per_hour} parts/h{of_bound(learned.throughput_per_hour)}"
+    )
     for i, (a, inv, blk) in enumerate(
         zip(
             learned.actions_per_hour,
@@ -130,8 +156,14 @@ def evaluate_command(
         typer.echo(
             f"  loader {i + 1}: {a:.0f} actions/h, {inv:.1f} invalid/h, blocked {100 * blk:.1f}% of the time"
         )
-    typer.echo(f"fifo       {fifo.throughput_per_hour}")
-    typer.echo(f"heuristic  {heuristic.throughput_per_hour}")
+    typer.echo(f"fifo       {fifo.throughput_per_hour}{of_bound(fifo.throughput_per_hour)}")
+    typer.echo(
+        f"heuristic  {heuristic.throughput_per_hour}{of_bound(heuristic.throughput_per_hour)}"
+    )
+    if planner is not None:
+        typer.echo(
+            f"rollout    {planner.throughput_per_hour}{of_bound(planner.throughput_per_hour)}"
+        )
     typer.echo(f"random     {random.throughput_per_hour} (masked)")
     typer.echo(f"bound      {bound.per_hour:.1f} ({bound.binding})")
     if saved is not None:
