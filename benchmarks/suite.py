@@ -220,7 +220,7 @@ def row(e: Entry, runs: list[dict[str, Any]], seeds: int) -> str:
     failed = [r for r in runs if "error" in r]
     if not done:
         why = f"failed: {failed[0]['error']}" if failed else "not run yet"
-        return f"| {e.label} | {e.preset} | – | {why} | | | | | | | {e.study} |"
+        return f"| {e.label} | {e.preset} | – | {why} | | | | | | | | {e.study} |"
     first = done[0]
     best = [r["best"] for r in done]
     final = [r["final"] for r in done]
@@ -233,15 +233,24 @@ def row(e: Entry, runs: list[dict[str, Any]], seeds: int) -> str:
         f"| {fmt_tp([d['throughput_per_hour'] for d in best])} | {acts} "
         f"| {fmt_tp([d['throughput_per_hour'] for d in final])} | {to95} "
         f"| {fmt_tp([b['fifo_throughput_per_hour']])} | {fmt_tp([b['heuristic_throughput_per_hour']])} "
-        f"| {b['upper_bound_per_hour']:.1f} | {e.study} |"
+        f"| {b['upper_bound_per_hour']:.1f} | {_of_bound(best, b['upper_bound_per_hour'])} "
+        f"| {e.study} |"
     )
+
+
+def _of_bound(best: list[dict[str, Any]], bound: float) -> str:
+    """The validated best as a share of the line's proven upper bound (mean over the seeds)."""
+    if bound <= 0:
+        return "–"
+    mean = sum(d["throughput_per_hour"]["mean"] for d in best) / len(best)
+    return f"{100.0 * mean / bound:.1f}%"
 
 
 def table(entries: list[Entry], results: dict[tuple[int, int], dict[str, Any]], seeds: int) -> str:
     head = (
         "| strategy | preset | episodes (budget) | validated best /h | actions/h per agent (best, seed 0) "
-        "| validated final /h | to 95% of best MA: episode, wall | FIFO /h | heuristic /h | bound /h | study |\n"
-        "|---|---|---|---|---|---|---|---|---|---|---|\n"
+        "| validated final /h | to 95% of best MA: episode, wall | FIFO /h | heuristic /h | bound /h | best % of bound | study |\n"
+        "|---|---|---|---|---|---|---|---|---|---|---|---|\n"
     )
     lines = [
         row(e, [results[k, s] for s in range(seeds) if (k, s) in results], seeds)
