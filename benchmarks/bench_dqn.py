@@ -105,9 +105,9 @@ def make_env() -> gym.Env | VecEnv:
     if ENV_KIND == "synthetic":
         return SyntheticMaskedEnv()
     from gantry_sb3.config.files import load_line_config
-    from gantry_sb3.wrappers import SharedLine
+    from gantry_sb3.wrappers import AgentView, SharedLine
 
-    view = SharedLine(load_line_config("exp2-restricted"), seed=0).view(0)
+    view = AgentView(SharedLine(load_line_config("exp2-restricted"), seed=0), 0)
     if VEC == "view":  # what the trainers use; both learners get the same VecEnv
         from gantry_sb3.learning.vec_env import ViewVecEnv
 

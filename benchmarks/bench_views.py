@@ -24,7 +24,7 @@ import numpy as np
 
 from gantry_sb3.config.files import load_preset, preset_names
 from gantry_sb3.sim import FifoController, LineConfig
-from gantry_sb3.wrappers import EnvConfig, SharedLine
+from gantry_sb3.wrappers import AgentView, EnvConfig, SharedLine
 
 
 def sample(mask: np.ndarray, rng: np.random.Generator) -> int:
@@ -34,7 +34,7 @@ def sample(mask: np.ndarray, rng: np.random.Generator) -> int:
 
 def bench_view(cfg: LineConfig, loader: int, steps: int, seed: int = 0) -> tuple[float, float]:
     """Steps per second of the view: (by wall clock, by this process's CPU time)."""
-    view = SharedLine(cfg, EnvConfig(), seed=seed).view(loader)
+    view = AgentView(SharedLine(cfg, EnvConfig(), seed=seed), loader)
     rng = np.random.default_rng(seed)
     _, info = view.reset(seed=seed)
     t0, c0 = time.perf_counter(), time.process_time()
@@ -47,7 +47,7 @@ def bench_view(cfg: LineConfig, loader: int, steps: int, seed: int = 0) -> tuple
 
 def bench_bare_line(cfg: LineConfig, loader: int, steps: int, seed: int = 0) -> float:
     """The same play on the bare simulator: steps/s (CPU time) without the view layer."""
-    view = SharedLine(cfg, EnvConfig(), seed=seed).view(loader)  # only for its rules
+    view = AgentView(SharedLine(cfg, EnvConfig(), seed=seed), loader)  # only for its rules
     line, rules = view.shared.line, view.rules
     fifo = FifoController()
     rng = np.random.default_rng(seed)
@@ -78,7 +78,7 @@ def learn_vs_random(steps: int) -> None:
 
     torch.set_num_threads(1)
     cfg = LineConfig(**load_preset("exp2-restricted")["line"])
-    view = SharedLine(cfg, EnvConfig(episode_minutes=10), seed=0).view(0)
+    view = AgentView(SharedLine(cfg, EnvConfig(episode_minutes=10), seed=0), 0)
     model = MaskablePPO(
         "MlpPolicy",
         DummyVecEnv([lambda: Monitor(view)]),
@@ -94,7 +94,7 @@ def learn_vs_random(steps: int) -> None:
     t0 = time.perf_counter()
     model.learn(steps)
     learn_s = time.perf_counter() - t0
-    test_view = SharedLine(cfg, seed=99).view(0)
+    test_view = AgentView(SharedLine(cfg, seed=99), 0)
     rng = np.random.default_rng(0)
 
     def throughput(choose: object, episodes: int = 5) -> float:

@@ -5,7 +5,9 @@ from __future__ import annotations
 import json
 import shutil
 from pathlib import Path
+from typing import Any
 
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -15,6 +17,7 @@ from gantry_sb3.cli.app import app
 from gantry_sb3.config.files import load_line_config, preset_names
 from gantry_sb3.config.run import load_run_config
 from gantry_sb3.learning.evaluation import MaskedRandom, run_episodes
+from gantry_sb3.learning.players import GlobalModelController, ModelCoPlayer, PerLoader
 from gantry_sb3.learning.rundir import RunDirectory
 from gantry_sb3.learning.trainer import Trainer
 from gantry_sb3.sim import (
@@ -23,9 +26,11 @@ from gantry_sb3.sim import (
     LineConfig,
     LoaderConfig,
     RandomController,
+    make_line,
+    run_episode,
 )
 from gantry_sb3.sim.bound import throughput_bound
-from gantry_sb3.wrappers import EnvConfig
+from gantry_sb3.wrappers import AgentView, EnvConfig, GlobalView, LoaderDecision, SharedLine
 
 runner = CliRunner()
 
@@ -181,3 +186,74 @@ def test_bound_holds_on_presets(name: str) -> None:
     for controller in (FifoController(), HeuristicController()):
         ev = run_episodes(cfg, controller, episodes=3, hours=2.0, seed=0)
         assert 0 < ev.throughput_per_hour.max <= bound.per_hour
+
+
+# ---- the model adapters show a model what its view showed it ----------------------------------
+class RecordingModel:
+    """An SB3-like masked model recording what it is shown; its choice depends on that and on
+    how many decisions it made (so two copies shown the same agree throughout)."""
+
+    def __init__(self) -> None:
+        self.seen: list[tuple[bytes, bytes]] = []
+
+    def predict(self, obs, state=None, episode_start=None, deterministic=False, action_masks=None):
+        self.seen.append((obs.tobytes(), action_masks.tobytes()))
+        allowed = np.flatnonzero(action_masks)
+        return np.array(allowed[(len(self.seen) * 5 + int(obs.sum())) % len(allowed)]), None
+
+
+def _view_play(env: Any, model: RecordingModel, seed: int) -> float:
+    """One episode on a view, actions from ``model``; the episode's throughput."""
+    obs, info = env.reset(seed=seed)
+    while True:
+        action, _ = model.predict(obs, action_masks=info["action_mask"])
+        obs, _, _, trunc, info = env.step(int(action))
+        if trunc:
+            return info["throughput_per_hour"]
+
+
+def _episode_seed(seed: int) -> int:
+    return int(np.random.default_rng(seed).integers(2**63))  # a view's first episode seed
+
+
+@pytest.mark.parametrize("name", ["exp2-restricted", "three-loaders-4x2"])
+def test_model_co_player_sees_what_the_agent_view_showed(name: str) -> None:
+    cfg, env = load_line_config(name), EnvConfig(episode_minutes=20)
+    in_view = RecordingModel()
+    thr = _view_play(AgentView(SharedLine(cfg, env, seed=0), 0), in_view, seed=3)
+    as_player = RecordingModel()
+    line = make_line(cfg, 0)
+    line.reset(_episode_seed(3))
+    fifo = FifoController()  # the view's co-players: one FIFO for the others
+    players = PerLoader([ModelCoPlayer(as_player, 0, env), *[fifo] * (line.n_loaders - 1)])
+    stats = run_episode(line, players, env.episode_seconds)
+    assert len(in_view.seen) > 50 and as_player.seen == in_view.seen
+    assert stats.throughput_per_hour == thr
+
+
+def test_global_model_controller_sees_what_the_global_view_showed() -> None:
+    cfg, env = load_line_config("exp2-restricted"), EnvConfig(episode_minutes=20)
+    in_view = RecordingModel()
+    thr = _view_play(GlobalView(cfg, env, seed=0), in_view, seed=4)
+    as_controller = RecordingModel()
+    line = make_line(cfg, 0)
+    line.reset(_episode_seed(4))
+    stats = run_episode(line, GlobalModelController(as_controller, env), env.episode_seconds)
+    assert len(in_view.seen) > 50 and as_controller.seen == in_view.seen
+    assert stats.throughput_per_hour == thr
+
+
+def test_masked_random_picks_only_allowed_actions() -> None:
+    cfg = load_line_config("exp5-failures-all-stations")
+    line = make_line(cfg, 0)
+    player = MaskedRandom(EnvConfig(), seed=1)
+    player.reset(line)
+    rules = [LoaderDecision(line, i) for i in range(line.n_loaders)]
+    for _ in range(2000):
+        i = line.next_request(3600.0)
+        if i < 0:
+            break
+        action = player.decide(line, i)
+        rules[i].update()
+        assert rules[i].rules.mask[rules[i].actions.to_local(action)]
+        line.apply(i, action)

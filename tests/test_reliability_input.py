@@ -256,7 +256,9 @@ def test_line_apply_refuses_bad_ids_without_changing_anything() -> None:
 
 
 def test_agent_view_step_refuses_bad_actions() -> None:
-    view = SharedLine(load_line_config("exp2-restricted"), EnvConfig(episode_minutes=1), 0).view(0)
+    view = AgentView(
+        SharedLine(load_line_config("exp2-restricted"), EnvConfig(episode_minutes=1), 0), 0
+    )
     view.reset()
     n = view.action_space.n
     for bad, exc in [
@@ -424,7 +426,7 @@ def test_line_serves_no_request_at_the_horizon() -> None:
 
 
 def test_agent_view_ends_on_a_request_at_the_horizon_and_keeps_its_reward() -> None:
-    view = SharedLine(SCRIPT_LINE, HORIZON_ENV, seed=0).view(0)
+    view = AgentView(SharedLine(SCRIPT_LINE, HORIZON_ENV, seed=0), 0)
     view.reset()
     _, r, _, trunc, info = view.step(view.actions.wait)
     assert (r, trunc, info["sim_time"], info["duration"]) == (0.0, False, 3.0, 3.0)
@@ -451,7 +453,7 @@ def test_pettingzoo_ends_on_a_request_at_the_horizon() -> None:
     pz = pytest.importorskip("gantry_sb3.wrappers.pettingzoo_env")
     env = pz.GantryAECEnv(SCRIPT_LINE, HORIZON_ENV, seed=0)
     env.reset()
-    actions = env._rules[0].actions
+    actions = env.decisions[0].actions
     env.step(actions.to_local(env.line.actions.wait))
     assert env.line.time == 3.0 and not env.truncations["loader_0"]
     env.step(actions.to_local(env.line.actions.load))

@@ -16,6 +16,7 @@ from hypothesis import strategies as st
 
 from gantry_sb3.config.env import Restriction, RestrictionConfig, RewardConfig
 from gantry_sb3.config.files import load_preset, preset_names
+from gantry_sb3.learning.players import ModelCoPlayer
 from gantry_sb3.sim import (
     Completion,
     FifoController,
@@ -30,7 +31,6 @@ from gantry_sb3.wrappers import (
     AgentView,
     EnvConfig,
     GlobalView,
-    ModelCoPlayer,
     SharedLine,
     SharedLineAbortedError,
     run_threads,
@@ -121,7 +121,7 @@ OWN = {
 def run_scripted_view(i: int) -> tuple[list[float], list[tuple[float, bool]], Scripted, AgentView]:
     other = Scripted(SCRIPT[1 - i])
     shared = SharedLine(SCRIPT_LINE, SCRIPT_ENV, seed=0, co_players={1 - i: other})
-    view = shared.view(i)
+    view = AgentView(shared, i)
     local = [view.actions.to_local(a) for a in SCRIPT[i]]
     _, info = view.reset()
     times, steps = [info["sim_time"]], []
@@ -145,7 +145,7 @@ def test_scripted_requests_one_view(i: int) -> None:
 
 def test_scripted_passive_changes_and_rewards() -> None:
     shared = SharedLine(SCRIPT_LINE, SCRIPT_ENV, seed=0, co_players={1: Scripted(SCRIPT[1])})
-    view = shared.view(0)
+    view = AgentView(shared, 0)
     names = view.describe()
     obs, _ = view.reset()
     assert obs[names.index("grip=empty")] == 1
@@ -164,7 +164,7 @@ def test_scripted_passive_changes_and_rewards() -> None:
 
 def test_scripted_requests_two_threads() -> None:
     shared = SharedLine(SCRIPT_LINE, SCRIPT_ENV, seed=0)
-    views = [shared.view(0), shared.view(1)]
+    views = [AgentView(shared, 0), AgentView(shared, 1)]
     order: list[tuple[int, float]] = []
     own: dict[int, tuple[list[float], list[tuple[float, bool]]]] = {}
 
@@ -488,7 +488,7 @@ def test_rewards_on_a_scripted_episode(function: str) -> None:
         episode_minutes=10, rewards=RewardConfig(function=function, drive_penalty="consecutive")
     )
     shared = SharedLine(preset("sarl-1-loader"), env, seed=3)
-    view = shared.view(0)
+    view = AgentView(shared, 0)
     line = shared.line
     script = FifoController()
     view.reset()
@@ -525,9 +525,9 @@ def test_check_env_every_preset_and_loader(name: str) -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # the checker's warnings count as failures too
         for i in range(len(cfg.loaders)):
-            check_env(SharedLine(cfg, seed=1).view(i), skip_render_check=True)
+            check_env(AgentView(SharedLine(cfg, seed=1), i), skip_render_check=True)
             check_env(
-                SharedLine(cfg, EnvConfig(observation="global"), seed=1).view(i),
+                AgentView(SharedLine(cfg, EnvConfig(observation="global"), seed=1), i),
                 skip_render_check=True,
             )
         check_env(GlobalView(cfg, seed=1), skip_render_check=True)
@@ -535,7 +535,10 @@ def test_check_env_every_preset_and_loader(name: str) -> None:
 
 def test_local_observation_encoding() -> None:
     shared = SharedLine(preset("exp5-failures-restricted"), seed=0)
-    v0, v1 = shared.view(0), SharedLine(preset("exp5-failures-restricted"), seed=0).view(1)
+    v0, v1 = (
+        AgentView(shared, 0),
+        AgentView(SharedLine(preset("exp5-failures-restricted"), seed=0), 1),
+    )
     n0, n1 = v0.describe(), v1.describe()
     assert len(n0) == v0.observation_space.shape[0] and len(set(n0)) == len(n0)
     assert "Conveyor_In.available" in n0 and "Conveyor_In.available" not in n1
@@ -554,13 +557,13 @@ def test_local_observation_encoding() -> None:
     assert info["penalty"].dtype == np.float32
     assert ((info["penalty"] == 100.0) == ~info["action_mask"]).all()
     assert (v0.penalty_vector() == info["penalty"]).all()
-    middle = SharedLine(preset("three-loaders-4x2"), seed=0).view(1).describe()
+    middle = AgentView(SharedLine(preset("three-loaders-4x2"), seed=0), 1).describe()
     assert any(n.startswith("L1.") for n in middle) and any(n.startswith("L3.") for n in middle)
 
 
 def test_step_info_and_episode_end() -> None:
     env = EnvConfig(episode_minutes=2)
-    view = SharedLine(preset("exp2-restricted"), env, seed=5).view(0)
+    view = AgentView(SharedLine(preset("exp2-restricted"), env, seed=5), 0)
     rng = np.random.default_rng(0)
     obs, info = view.reset()
     t_prev, steps = 0.0, 0
@@ -587,7 +590,7 @@ def test_step_info_and_episode_end() -> None:
 
 
 def test_reset_seed_reproduces_episode() -> None:
-    view = SharedLine(preset("exp5-failures-all-stations"), seed=1).view(1)
+    view = AgentView(SharedLine(preset("exp5-failures-all-stations"), seed=1), 1)
 
     def episode(seed: int | None) -> list[float]:
         rng = np.random.default_rng(0)
@@ -656,7 +659,9 @@ def test_co_players_and_model_co_player() -> None:
 
     masked = MaskModel()
     for player in (ModelCoPlayer(NoMaskModel(), 1), ModelCoPlayer(masked, 1)):
-        view = SharedLine(cfg, EnvConfig(episode_minutes=1), seed=0, co_players={1: player}).view(0)
+        view = AgentView(
+            SharedLine(cfg, EnvConfig(episode_minutes=1), seed=0, co_players={1: player}), 0
+        )
         view.reset()
         while not view.step(view.actions.wait)[3]:
             pass
@@ -673,7 +678,7 @@ def test_maskable_ppo_runs_on_agent_view() -> None:
     from stable_baselines3.common.monitor import Monitor
     from stable_baselines3.common.vec_env import DummyVecEnv
 
-    view = SharedLine(preset("exp2-restricted"), EnvConfig(episode_minutes=2), seed=0).view(0)
+    view = AgentView(SharedLine(preset("exp2-restricted"), EnvConfig(episode_minutes=2), seed=0), 0)
     env = DummyVecEnv([lambda: Monitor(view)])
     model = MaskablePPO(
         "MlpPolicy", env, n_steps=64, batch_size=32, n_epochs=1, seed=0, device="cpu"
@@ -685,7 +690,7 @@ def test_maskable_ppo_runs_on_agent_view() -> None:
     # The trained model as co-player of loader 1 on another line.
     other = SharedLine(preset("exp2-restricted"), EnvConfig(episode_minutes=1), seed=0)
     other.set_co_player(0, ModelCoPlayer(model, 0))
-    v1 = other.view(1)
+    v1 = AgentView(other, 1)
     v1.reset()
     while not v1.step(v1.actions.wait)[3]:
         pass
@@ -697,8 +702,8 @@ def test_single_view_touches_no_threading() -> None:
             raise AssertionError(f"condition used: {name}")
 
     shared = SharedLine(preset("exp2-restricted"), EnvConfig(episode_minutes=2), seed=0)
-    view = shared.view(0)
-    shared._cond = Untouchable()  # type: ignore[assignment]
+    view = AgentView(shared, 0)
+    shared.turns._cond = Untouchable()  # type: ignore[assignment]
     rng = np.random.default_rng(0)
     for _ in range(2):
         _, info = view.reset()
@@ -836,6 +841,72 @@ def test_released_view_hands_its_loader_to_fifo() -> None:
     assert episodes == [0, 3] and shared.view_loaders == []
 
 
+def test_release_whose_handover_reaches_the_end_wakes_the_other_view() -> None:
+    """Loader 1's view closes at its request at 5 s; FIFO takes over and the line runs to the end
+    (6 s) before loader 2's next request (its unload at 4.5 s lasts until 7.5 s). Loader 2's view,
+    waiting for its turn, must see the episode end, not wait forever."""
+    shared = SharedLine(SCRIPT_LINE, SCRIPT_ENV, seed=0)
+    views = [AgentView(shared, 0), AgentView(shared, 1)]
+    script = {0: SCRIPT[0][:3], 1: [UNLOAD, LOAD, D, UNLOAD]}
+    last: dict[int, dict] = {}
+
+    def agent(i: int) -> None:
+        view = views[i]
+        view.reset()
+        for a in script[i]:
+            *_, trunc, info = view.step(view.actions.to_local(a))
+            last[i] = {"sim_time": info["sim_time"], "truncated": trunc}
+        if i == 0:
+            view.close()  # at its request at 5 s
+
+    run_threads(shared, [lambda: agent(0), lambda: agent(1)], timeout=10)
+    assert last == {
+        0: {"sim_time": 5.0, "truncated": False},
+        1: {"sim_time": 6.0, "truncated": True},
+    }
+
+
+def test_run_threads_on_ctrl_c_closes_the_line_and_waits() -> None:
+    """Ctrl-C in the caller: the line is closed, every thread ends; with ``on_interrupt`` the
+    results so far come back, without it the KeyboardInterrupt is re-raised."""
+    import _thread
+
+    def run(on_interrupt: Callable[[], None] | None) -> tuple[list[str | None], list[str]]:
+        shared = SharedLine(preset("exp2-restricted"), THREAD_ENV, seed=0)
+        views = [AgentView(shared, i) for i in range(2)]
+        calls: list[str] = []
+
+        def agent(i: int) -> str:
+            view = views[i]
+            rng = np.random.default_rng(i)
+            _, info = view.reset()
+            steps = 0
+            while not shared.closed:
+                _, _, _, trunc, info = view.step(sample(info["action_mask"], rng))
+                steps += 1
+                if steps == 200 and i == 0:
+                    time.sleep(0.2)  # the caller waits in run_threads by now
+                    _thread.interrupt_main()
+                if trunc and not shared.closed:
+                    _, info = view.reset()
+            return threading.current_thread().name
+
+        def interrupted() -> None:
+            calls.append("on_interrupt")
+
+        names = ["first", "second"]
+        hook = interrupted if on_interrupt is not None else None
+        return run_threads(
+            shared, [lambda: agent(0), lambda: agent(1)], 30, names=names, on_interrupt=hook
+        ), calls
+
+    results, calls = run(on_interrupt=lambda: None)
+    assert results == ["first", "second"] and calls == ["on_interrupt"]
+    with pytest.raises(KeyboardInterrupt):
+        run(on_interrupt=None)
+    assert not [t for t in threading.enumerate() if t.name in ("first", "second")]
+
+
 # ---------------------------------------------------------------------------- PettingZoo
 def test_pettingzoo_aec_api() -> None:
     pytest.importorskip("pettingzoo")
@@ -897,7 +968,7 @@ def test_maskable_ppo_beats_random_masked_policy() -> None:
 
     torch.set_num_threads(1)
     cfg = preset("exp2-restricted")
-    view = SharedLine(cfg, EnvConfig(episode_minutes=10), seed=0).view(0)
+    view = AgentView(SharedLine(cfg, EnvConfig(episode_minutes=10), seed=0), 0)
     model = MaskablePPO(
         "MlpPolicy",
         DummyVecEnv([lambda: Monitor(view)]),
@@ -912,7 +983,7 @@ def test_maskable_ppo_beats_random_masked_policy() -> None:
     )
     model.learn(8_192)
     rng = np.random.default_rng(0)
-    test_view = SharedLine(cfg, seed=99).view(0)
+    test_view = AgentView(SharedLine(cfg, seed=99), 0)
 
     def trained(obs: np.ndarray, mask: np.ndarray) -> int:
         return int(model.predict(obs, deterministic=True, action_masks=mask)[0])

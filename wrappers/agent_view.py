@@ -17,11 +17,12 @@ step of length 0 after it).
 Actions are local ids ``0 .. action_space.n - 1``: Python or numpy integers, or a 0-d or
 one-element integer array (as SB3 passes them); anything else raises ValueError or TypeError.
 
-``info`` keys (step): ``duration``, ``sim_time``, ``reward_type`` (RewardType name),
-``valid`` (the simulator did what the action says), ``throughput_per_hour`` (running),
-``action_mask``, ``exploration_mask``, ``penalty`` (float32 P(s)) for the returned state;
-at the episode end also ``episode_stats`` (:class:`~gantry_sb3.sim.line.LineStats`; not when
-the line was closed).
+``info`` keys (step; :mod:`~gantry_sb3.wrappers.info_keys` names the ones a learner reads,
+:class:`~gantry_sb3.wrappers.decision.LoaderDecision` builds them): ``duration``, ``sim_time``,
+``reward_type`` (RewardType name), ``valid`` (the simulator did what the action says),
+``throughput_per_hour`` (running), ``action_mask``, ``exploration_mask``, ``penalty`` (float32
+P(s)) for the returned state; at the episode end also ``episode_stats``
+(:class:`~gantry_sb3.sim.backend.LineStats`; not when the line was closed).
 ``reset`` info has ``sim_time`` and the three mask entries.
 """
 
@@ -33,13 +34,10 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from gantry_sb3.sim.line import Completion, RewardType, index_of
-from gantry_sb3.wrappers.restrictions import ActionRules
-
-from .observation import make_observation
-from .shared import SharedLine
-
-_REWARD_NAMES = [r.name for r in RewardType]  # enum .name is slow on the hot path
+from gantry_sb3.sim.backend import Completion
+from gantry_sb3.sim.line import index_of
+from gantry_sb3.wrappers.decision import LoaderDecision
+from gantry_sb3.wrappers.shared import SharedLine
 
 
 class AgentView(gym.Env):
@@ -49,21 +47,19 @@ class AgentView(gym.Env):
 
     def __init__(self, shared: SharedLine, loader: int) -> None:
         super().__init__()
-        shared._register(loader, self)
+        shared.register(loader)
         self.shared = shared
         self.loader = loader
-        cfg = shared.env_config
         line = shared.line
         self._line = line
-        self.rules = ActionRules(line, loader, cfg.restrictions)
-        self.actions = self.rules.actions
+        self.decision = decision = LoaderDecision(line, loader, shared.env_config)
+        self.rules = decision.rules
+        self.actions = decision.actions
         self.action_names: list[str] = list(self.actions.names)
-        self._obs = make_observation(cfg.observation, line, loader)
-        self.observation_space = self._obs.space
+        self.observation_space = decision.observation.space
         self.action_space = spaces.Discrete(self.actions.n)
         self._n_actions = self.actions.n
         self._to_global = self.actions.to_global
-        self._penalty = float(cfg.penalty)
         self._rewards = shared.rewards
         self._t_request = 0.0
         self._in_episode = False
@@ -74,45 +70,39 @@ class AgentView(gym.Env):
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
-        self._in_episode = self.shared._reset_turn(self.loader, seed)
+        self._in_episode = self.shared.reset_turn(self.loader, seed)
         self._end_pending = not self._in_episode
         line = self._line
         self._t_request = line.time
-        obs = self._observe()
-        return obs, self._mask_info({"sim_time": line.time})
+        obs = self.decision.observe()
+        return obs, self.decision.mask_info({"sim_time": line.time})
 
     def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         n = self._n_actions
         if type(action) is not int or not 0 <= action < n:  # cheap check first: the hot path
             action = index_of(action, n, "action")
+        shared = self.shared
         if not self._in_episode:
-            self.shared._raise_if_aborted()
-            if self._end_pending or self.shared._stopped:  # return promptly, truncated
+            shared.raise_if_aborted()
+            if self._end_pending or shared.stopped:  # return promptly, truncated
                 self._end_pending = False
-                return self._observe(), 0.0, False, True, self._end_info()
+                return self.decision.observe(), 0.0, False, True, self._end_info()
             raise RuntimeError("step() before reset() or after the episode ended")
         i = self.loader
         line = self._line
-        if self.shared._step_turn(i, self._to_global[action]):
+        decision = self.decision
+        if shared.step_turn(i, self._to_global[action]):
             c = line.completion[i]
             reward = self._rewards.reward(i, c)
             self._t_request = line.time
-            obs = self._observe()
-            t = line.time
-            info = {
-                "duration": c.step_seconds,
-                "sim_time": t,
-                "reward_type": _REWARD_NAMES[c.reward_type],
-                "valid": c.valid,
-                "throughput_per_hour": line.finished * 3600.0 / t if t > 0 else 0.0,
-            }
-            return obs, reward, False, False, self._mask_info(info)
+            obs = decision.observe()
+            return obs, reward, False, False, decision.request_info(c.step_seconds, c)
         # Episode end (or stop). An action that completed exactly at the end keeps its reward;
         # one still running is unfinished and earns nothing.
         self._in_episode = False
-        done = None if self.shared._stopped else line.pending_completion(i)
+        done = None if shared.stopped else line.pending_completion(i)
         reward = self._rewards.reward(i, done) if done is not None else 0.0
-        return self._observe(), reward, False, True, self._end_info(done)
+        return decision.observe(), reward, False, True, self._end_info(done)
 
     @property
     def n_loaders(self) -> int:
@@ -130,44 +120,26 @@ class AgentView(gym.Env):
     # ------------------------------------------------------------------ masks
     def action_masks(self) -> np.ndarray:
         """Allowed local actions in the current state (sb3-contrib MaskablePPO convention)."""
-        return self.rules.mask.copy()
+        return self.decision.action_mask()
 
     def exploration_mask(self) -> np.ndarray:
         """Actions random exploration may pick (may be stricter than :meth:`action_masks`)."""
-        return self.rules.explore.copy()
+        return self.decision.exploration_mask()
 
     def penalty_vector(self) -> np.ndarray:
         """P(s): the penalty for each restricted action, 0 for allowed ones (float32)."""
-        return self.rules.penalty(self._penalty)
+        return self.decision.penalty_vector()
 
     # ------------------------------------------------------------------ internals
-    def _observe(self) -> np.ndarray:
-        self.rules.update()
-        return self._obs.build()
-
-    def _mask_info(self, info: dict[str, Any]) -> dict[str, Any]:
-        rules = self.rules
-        info["action_mask"] = rules.mask.copy()
-        info["exploration_mask"] = rules.explore.copy()
-        info["penalty"] = rules.penalty(self._penalty)
-        return info
-
     def _end_info(self, done: Completion | None = None) -> dict[str, Any]:
         line = self._line
-        t = line.time
-        info = {
-            "duration": t - self._t_request,
-            "sim_time": t,
-            "reward_type": _REWARD_NAMES[done.reward_type] if done is not None else "NONE",
-            "valid": done.valid if done is not None else True,
-            "throughput_per_hour": line.finished * 3600.0 / t if t > 0 else 0.0,
-        }
-        if not self.shared._stopped:
+        info = self.decision.request_info(line.time - self._t_request, done)
+        if not self.shared.stopped:
             # A real end (not a stop). The line is reset right after (auto-reset): its episode
             # statistics go now.
             info["episode_stats"] = line.stats()
-        return self._mask_info(info)
+        return info
 
     def describe(self) -> list[str]:
         """Observation feature names, in vector order."""
-        return self._obs.describe()
+        return self.decision.observation.describe()

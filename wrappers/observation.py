@@ -27,7 +27,9 @@ from __future__ import annotations
 import numpy as np
 from gymnasium import spaces
 
-from gantry_sb3.sim.line import DRIVE, Line
+from gantry_sb3.sim.backend import Kind, LineBackend
+
+DRIVE = Kind.DRIVE
 
 _KINDS = ("idle", "drive", "load", "unload", "wait")  # Kind + 1
 
@@ -47,11 +49,11 @@ class _Features:
 class _StationBlock:
     """The states of a range of stations: CI availability, machine states, nothing for CO."""
 
-    def __init__(self, line: Line, stations: range, feats: _Features) -> None:
+    def __init__(self, line: LineBackend, stations: range, feats: _Features) -> None:
         self.ci_off = -1
         self.machines: list[tuple[int, int]] = []  # (station, offset of its one-hot)
         states = ["empty", "processing", "finished"]
-        if line.config.failures.enabled:
+        if line.layout.failures:
             states.append("failed")
         last = line.n_stations - 1
         names = line.station_names
@@ -61,7 +63,7 @@ class _StationBlock:
             elif s != last:
                 self.machines.append((s, feats.add([f"{names[s]}.{st}" for st in states])))
 
-    def fill(self, line: Line, buf: np.ndarray) -> None:
+    def fill(self, line: LineBackend, buf: np.ndarray) -> None:
         if self.ci_off >= 0 and line.ci_count > 0:
             buf[self.ci_off] = 1.0
         machine = line.machine
@@ -76,7 +78,13 @@ class _LoaderBlock:
     """
 
     def __init__(
-        self, line: Line, loader: int, feats: _Features, prefix: str, gripper: bool, action: bool
+        self,
+        line: LineBackend,
+        loader: int,
+        feats: _Features,
+        prefix: str,
+        gripper: bool,
+        action: bool,
     ) -> None:
         self.loader = loader
         self.lo, hi = line.areas[loader]
@@ -92,7 +100,7 @@ class _LoaderBlock:
             self.target_off = feats.add([f"{prefix}target={names[s]}" for s in area])
         self.blocked_off = feats.add([f"{prefix}blocked"])
 
-    def fill(self, line: Line, buf: np.ndarray) -> None:
+    def fill(self, line: LineBackend, buf: np.ndarray) -> None:
         j = self.loader
         buf[self.pos_off + line.loader_pos(j) - self.lo] = 1.0
         if self.grip_off >= 0:
@@ -109,7 +117,7 @@ class _LoaderBlock:
 class Observation:
     """Builds one kind of observation of a line into a reused buffer."""
 
-    def __init__(self, line: Line, blocks: list, feats: _Features) -> None:
+    def __init__(self, line: LineBackend, blocks: list, feats: _Features) -> None:
         self.line = line
         self._blocks = blocks
         self._names = feats.names
@@ -131,7 +139,7 @@ class Observation:
         return buf.copy()
 
 
-def local_observation(line: Line, loader: int) -> Observation:
+def local_observation(line: LineBackend, loader: int) -> Observation:
     """Loader ``loader``'s local state (see the module docstring)."""
     feats = _Features()
     blocks: list = [_LoaderBlock(line, loader, feats, "", gripper=True, action=False)]
@@ -143,7 +151,7 @@ def local_observation(line: Line, loader: int) -> Observation:
     return Observation(line, blocks, feats)
 
 
-def global_observation(line: Line) -> Observation:
+def global_observation(line: LineBackend) -> Observation:
     """The full line state: every loader, every station."""
     feats = _Features()
     blocks: list = []
@@ -153,7 +161,7 @@ def global_observation(line: Line) -> Observation:
     return Observation(line, blocks, feats)
 
 
-def make_observation(kind: str, line: Line, loader: int) -> Observation:
+def make_observation(kind: str, line: LineBackend, loader: int) -> Observation:
     """``local`` or ``global`` observation for the view of ``loader``."""
     if kind == "local":
         return local_observation(line, loader)

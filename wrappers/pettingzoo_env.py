@@ -8,8 +8,11 @@ Optional: this module needs the ``pettingzoo`` extra (``gantry_sb3.wrappers`` do
   :class:`~gantry_sb3.wrappers.agent_view.AgentView`) and ``action_mask`` (int8, allowed local
   actions), the PettingZoo convention for masked actions.
 * The reward of a loader's action arrives at its next request; ``_cumulative_rewards`` carries
-  it until the agent acts. ``infos[agent]`` holds ``duration`` (time between the agent's two
-  requests), ``sim_time``, ``reward_type``, ``action_mask``, ``exploration_mask``, ``penalty``.
+  it until the agent acts. ``infos[agent]`` (built by
+  :class:`~gantry_sb3.wrappers.decision.LoaderDecision`, as for the per-agent view) holds
+  ``duration`` (time between the agent's two requests, 0 at reset), ``sim_time``,
+  ``reward_type``, ``valid``, ``throughput_per_hour``, ``action_mask``, ``exploration_mask``,
+  ``penalty``; at the episode end also ``episode_stats``.
 * The episode ends for all agents together at the end time (``truncated``); the actions still
   running earn nothing, the ones completed exactly at the end keep their rewards (requests at
   the end time are not served).
@@ -33,11 +36,12 @@ from gymnasium import spaces
 
 from gantry_sb3.config.env import EnvConfig
 from gantry_sb3.config.line import LineConfig
-from gantry_sb3.sim.line import Line, index_of
-from gantry_sb3.wrappers.restrictions import ActionRules
+from gantry_sb3.sim.backend import Completion
+from gantry_sb3.sim.episode import Episode
+from gantry_sb3.sim.factory import make_line
+from gantry_sb3.sim.line import index_of
+from gantry_sb3.wrappers.decision import LoaderDecision
 from gantry_sb3.wrappers.rewards import RewardCalculator
-
-from .observation import make_observation
 
 
 class GantryAECEnv(AECEnv):
@@ -53,28 +57,30 @@ class GantryAECEnv(AECEnv):
     ) -> None:
         super().__init__()
         self.env_config = cfg = env_config if env_config is not None else EnvConfig()
-        self.line = line = Line(line_config, seed)
+        self.line = line = make_line(line_config, seed)
         self.end_time = cfg.episode_seconds
+        self.episode = Episode(line, self.end_time)  # no players: every loader is an agent
         self.reward_calculator = RewardCalculator(cfg.rewards, line.n_steps, line.n_loaders)
         n = line.n_loaders
         self.possible_agents = [f"loader_{i}" for i in range(n)]
         self._index = {a: i for i, a in enumerate(self.possible_agents)}
-        self._rules = [ActionRules(line, i, cfg.restrictions) for i in range(n)]
-        self._obs = [make_observation(cfg.observation, line, i) for i in range(n)]
-        self._penalty = float(cfg.penalty)
+        # Per loader: its rules, observation and penalty, and the infos built from them.
+        self.decisions = [LoaderDecision(line, i, cfg) for i in range(n)]
         self._observation_spaces = {
             a: spaces.Dict(
                 {
-                    "observation": self._obs[i].space,
-                    "action_mask": spaces.Box(0, 1, (self._rules[i].actions.n,), dtype=np.int8),
+                    "observation": self.decisions[i].observation.space,
+                    "action_mask": spaces.Box(0, 1, (self.decisions[i].actions.n,), dtype=np.int8),
                 }
             )
             for a, i in self._index.items()
         }
         self._action_spaces = {
-            a: spaces.Discrete(self._rules[i].actions.n) for a, i in self._index.items()
+            a: spaces.Discrete(self.decisions[i].actions.n) for a, i in self._index.items()
         }
-        self.action_names = {a: list(self._rules[i].actions.names) for a, i in self._index.items()}
+        self.action_names = {
+            a: list(self.decisions[i].actions.names) for a, i in self._index.items()
+        }
         self._seeds = np.random.default_rng(seed)
         self._t_request = [0.0] * n
         self.agents: list[str] = []
@@ -90,7 +96,7 @@ class GantryAECEnv(AECEnv):
         if seed is not None:
             self._seeds = np.random.default_rng(seed)
         line = self.line
-        line.reset(int(self._seeds.integers(2**63)))
+        self.episode.start(int(self._seeds.integers(2**63)))
         self.reward_calculator.reset()
         self.agents = list(self.possible_agents)
         self.rewards = dict.fromkeys(self.agents, 0.0)
@@ -99,15 +105,15 @@ class GantryAECEnv(AECEnv):
         self.truncations = dict.fromkeys(self.agents, False)
         self.infos = {a: {} for a in self.agents}
         self._t_request = [0.0] * line.n_loaders
-        j = line.next_request(self.end_time)
+        j = self.episode.next_decision()
         self.agent_selection = self.possible_agents[j]
-        self.infos[self.agent_selection] = self._request_info(j, {"duration": 0.0})
+        self.infos[self.agent_selection] = self._request_info(j, 0.0, None)
 
     def observe(self, agent: str) -> dict[str, np.ndarray]:
-        i = self._index[agent]
-        rules = self._rules[i]
-        rules.update()
-        return {"observation": self._obs[i].build(), "action_mask": rules.mask.astype(np.int8)}
+        decision = self.decisions[self._index[agent]]
+        obs = decision.observe()
+        # PettingZoo's convention for masked actions: the mask inside the observation, as int8.
+        return {"observation": obs, "action_mask": decision.rules.mask.astype(np.int8)}
 
     def step(self, action: int | None) -> None:
         agent = self.agent_selection
@@ -116,12 +122,12 @@ class GantryAECEnv(AECEnv):
             return
         i = self._index[agent]
         line = self.line
-        actions = self._rules[i].actions
+        actions = self.decisions[i].actions
         local = index_of(action, actions.n, "action")  # before anything changes
         self._cumulative_rewards[agent] = 0.0
         self.rewards = dict.fromkeys(self.agents, 0.0)
         line.apply(i, actions.to_global[local])
-        j = line.next_request(self.end_time)
+        j = self.episode.next_decision()
         if j < 0:
             # Episode end for everyone; the running actions are unfinished and earn nothing,
             # the ones completed exactly at the end keep their rewards.
@@ -132,28 +138,14 @@ class GantryAECEnv(AECEnv):
                 done = line.pending_completion(k)
                 if done is not None:
                     self.rewards[a] = self.reward_calculator.reward(k, done)
-                self.infos[a] = self._request_info(
-                    k,
-                    {
-                        "duration": t - self._t_request[k],
-                        "reward_type": done.reward_type.name if done is not None else "NONE",
-                        "valid": done.valid if done is not None else True,
-                        "episode_stats": stats,
-                    },
-                )
+                self.infos[a] = self._request_info(k, t - self._t_request[k], done)
+                self.infos[a]["episode_stats"] = stats
             self.agent_selection = self.agents[0]
         else:
             c = line.completion[j]
             name = self.possible_agents[j]
             self.rewards[name] = self.reward_calculator.reward(j, c)
-            self.infos[name] = self._request_info(
-                j,
-                {
-                    "duration": c.step_seconds,
-                    "reward_type": c.reward_type.name,
-                    "valid": c.valid,
-                },
-            )
+            self.infos[name] = self._request_info(j, c.step_seconds, c)
             self.agent_selection = name
         self._accumulate_rewards()
 
@@ -164,15 +156,8 @@ class GantryAECEnv(AECEnv):
         pass
 
     # ------------------------------------------------------------------ internals
-    def _request_info(self, i: int, info: dict[str, Any]) -> dict[str, Any]:
-        line = self.line
-        t = line.time
-        self._t_request[i] = t
-        rules = self._rules[i]
-        rules.update()
-        info["sim_time"] = t
-        info["throughput_per_hour"] = line.finished * 3600.0 / t if t > 0 else 0.0
-        info["action_mask"] = rules.mask.copy()
-        info["exploration_mask"] = rules.explore.copy()
-        info["penalty"] = rules.penalty(self._penalty)
-        return info
+    def _request_info(self, i: int, duration: float, done: Completion | None) -> dict[str, Any]:
+        self._t_request[i] = self.line.time
+        decision = self.decisions[i]
+        decision.update()
+        return decision.request_info(duration, done)

@@ -37,7 +37,7 @@ Two masks come out of this (:class:`ActionRules`):
                       wait just idles until the timeout. Wait is kept when nothing else is left.
 
 With rules 1-10 on, every allowed action is one the simulator considers valid
-(:meth:`~gantry_sb3.sim.line.Line.is_valid`).
+(:meth:`~gantry_sb3.sim.backend.LineBackend.is_valid`).
 """
 
 from __future__ import annotations
@@ -45,7 +45,11 @@ from __future__ import annotations
 import numpy as np
 
 from gantry_sb3.config.env import Restriction, RestrictionConfig
-from gantry_sb3.sim.line import EMPTY, FAILED, FINISHED, PROCESSING, WAIT, Line
+from gantry_sb3.sim.backend import Kind, LineBackend, MachineState
+
+# Module-level aliases of the enum members: a global lookup is cheaper than an enum attribute.
+EMPTY, PROCESSING, FINISHED, FAILED = MachineState
+WAIT = Kind.WAIT
 
 
 class LocalActions:
@@ -54,7 +58,7 @@ class LocalActions:
     A station outside the area (a conveyor the loader cannot reach, too) has no action at all.
     """
 
-    def __init__(self, line: Line, loader: int) -> None:
+    def __init__(self, line: LineBackend, loader: int) -> None:
         self.loader = loader
         self.lo, self.hi = line.areas[loader]
         self.n_drives = self.hi - self.lo + 1
@@ -88,7 +92,9 @@ class ActionRules:
     reference the fast masks are tested against).
     """
 
-    def __init__(self, line: Line, loader: int, config: RestrictionConfig | None = None) -> None:
+    def __init__(
+        self, line: LineBackend, loader: int, config: RestrictionConfig | None = None
+    ) -> None:
         self.config = config if config is not None else RestrictionConfig()
         self.line = line
         self.loader = loader

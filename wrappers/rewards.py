@@ -1,7 +1,7 @@
 """Reward functions: numbers for what a loader's completed action achieved.
 
-The simulator reports *what* an action achieved (:class:`~gantry_sb3.sim.line.RewardType` in the
-action's :class:`~gantry_sb3.sim.line.Completion`); this module turns that into a reward.
+The simulator reports *what* an action achieved (:class:`~gantry_sb3.sim.backend.RewardType` in the
+action's :class:`~gantry_sb3.sim.backend.Completion`); this module turns that into a reward.
 
 Functions (``RewardConfig.function``):
   ``default``    deliver 5, correct unload into a machine 2, correct load 1, waiting while
@@ -19,7 +19,7 @@ Drive penalty (``drive_penalty``), added on top:
 from __future__ import annotations
 
 from gantry_sb3.config.env import RewardConfig
-from gantry_sb3.sim.line import Completion, Kind, RewardType
+from gantry_sb3.sim.backend import Completion, Kind, RewardType
 
 
 class RewardCalculator:

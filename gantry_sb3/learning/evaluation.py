@@ -1,7 +1,9 @@
 """Validation of trained agents: greedy, masked, over many long episodes.
 
-Every loader is played by its agent's model through a :class:`~gantry_sb3.wrappers.ModelCoPlayer`
-(greedy, masks applied), on the run's own line unless another is given. Episodes use seeds
+Every loader is played by its agent's model through a
+:class:`~gantry_sb3.learning.players.ModelCoPlayer` (greedy, masks applied), a single-agent model
+through a :class:`~gantry_sb3.learning.players.GlobalModelController`, on the run's own line
+unless another is given. Episodes use seeds
 ``seed, seed+1, ...``, so controllers compared on the same seeds see the same arrivals,
 processing times and failures.
 """
@@ -17,11 +19,16 @@ from typing import Any
 
 import numpy as np
 
+from gantry_sb3.config.env import EnvConfig
 from gantry_sb3.config.files import ConfigError
-from gantry_sb3.sim import Controller, Line, LineConfig, LineStats
+from gantry_sb3.config.line import LineConfig
+from gantry_sb3.learning.players import GlobalModelController, ModelCoPlayer, PerLoader
+from gantry_sb3.learning.players import MaskedRandom as MaskedRandom  # the CLI's baseline
+from gantry_sb3.sim.backend import Controller, LineStats
+from gantry_sb3.sim.episode import run_episode
+from gantry_sb3.sim.factory import make_line
 from gantry_sb3.sim.stats import Summary, summarize
-from gantry_sb3.wrappers import EnvConfig, ModelCoPlayer, global_observation, make_observation
-from gantry_sb3.wrappers.restrictions import ActionRules
+from gantry_sb3.wrappers.decision import GlobalDecision, LoaderDecision
 
 # Which algorithm saved a zip, from the module of its policy class.
 _POLICY_MODULES = {
@@ -30,20 +37,6 @@ _POLICY_MODULES = {
     "stable_baselines3.dqn.policies": "sb3-dqn",
     "sb3_contrib.common.maskable.policies": "maskable-ppo",
 }
-
-
-class PerLoader:
-    """One controller per loader, as a single line controller."""
-
-    def __init__(self, players: Sequence[Controller]) -> None:
-        self.players = list(players)
-
-    def reset(self, line: Line) -> None:
-        for p in self.players:
-            p.reset(line)
-
-    def decide(self, line: Line, loader: int) -> int:
-        return self.players[loader].decide(line, loader)
 
 
 @dataclass(frozen=True)
@@ -68,11 +61,11 @@ class Evaluation:
 def run_episodes(
     line_config: LineConfig, controller: Controller, episodes: int, hours: float, seed: int
 ) -> Evaluation:
-    line = Line(line_config, seed)
+    line = make_line(line_config, seed)
     results = []
     for ep in range(episodes):
         line.reset(seed + ep)
-        results.append(line.run(controller, until=hours * 3600.0))
+        results.append(run_episode(line, controller, until=hours * 3600.0))
     n = line.n_loaders
     total_h = sum(r.sim_time for r in results) / 3600.0
     return Evaluation(
@@ -101,64 +94,6 @@ def evaluate_models(
     """Greedy, masked play of one model per loader."""
     players = [ModelCoPlayer(m, i, env_config, deterministic=True) for i, m in enumerate(models)]
     return run_episodes(line_config, PerLoader(players), episodes, hours, seed)
-
-
-class MaskedRandom:
-    """Uniformly random among the actions a loader's restrictions allow (a learner's floor)."""
-
-    def __init__(self, env_config: EnvConfig, seed: int = 0) -> None:
-        self.env_config = env_config
-        self._rng = np.random.default_rng(seed)
-        self._line: Line | None = None
-        self._rules: list[ActionRules] = []
-
-    def reset(self, line: Line) -> None:
-        if line is not self._line:
-            self._line = line
-            self._rules = [
-                ActionRules(line, i, self.env_config.restrictions) for i in range(line.n_loaders)
-            ]
-
-    def decide(self, line: Line, loader: int) -> int:
-        self.reset(line)
-        rules = self._rules[loader]
-        rules.update()
-        allowed = np.flatnonzero(rules.mask)
-        return rules.actions.to_global[int(allowed[self._rng.integers(len(allowed))])]
-
-
-class GlobalModelController:
-    """A single-agent (global view) model deciding for every loader, greedy and masked.
-
-    Builds exactly what :class:`~gantry_sb3.wrappers.GlobalView` shows its agent, but on any
-    line, so it runs on the same seeds as the other controllers.
-    """
-
-    def __init__(self, model: Any, env_config: EnvConfig) -> None:
-        self.model = model
-        self.env_config = env_config
-        self._line: Line | None = None
-
-    def reset(self, line: Line) -> None:
-        if line is self._line:
-            return
-        self._line = line
-        self._obs = global_observation(line)
-        self._rules = [
-            ActionRules(line, i, self.env_config.restrictions) for i in range(line.n_loaders)
-        ]
-        self._who = np.eye(line.n_loaders, dtype=np.float32)
-        self._mask = np.zeros(line.actions.n, dtype=bool)
-
-    def decide(self, line: Line, loader: int) -> int:
-        self.reset(line)
-        rules = self._rules[loader]
-        rules.update()
-        self._mask.fill(False)
-        self._mask[np.asarray(rules.actions.to_global)] = rules.mask
-        obs = np.concatenate((self._obs.build(), self._who[loader]))
-        action, _ = self.model.predict(obs, deterministic=True, action_masks=self._mask.copy())
-        return int(np.asarray(action).item())
 
 
 def zip_algo(path: Path) -> str:
@@ -198,15 +133,16 @@ def check_spaces(
     models: Sequence[Any], line_config: LineConfig, env_config: EnvConfig, sarl: bool
 ) -> None:
     """Each model's spaces must fit its loader on this line: say which agent and which sizes."""
-    line = Line(line_config, 0)
+    line = make_line(line_config, 0)
     per_agent = []
     for i in range(line.n_loaders):
-        obs = make_observation(env_config.observation, line, i)
-        per_agent.append((obs.size, ActionRules(line, i, env_config.restrictions).actions.n))
+        decision = LoaderDecision(line, i, env_config)
+        per_agent.append((decision.observation.size, decision.actions.n))
     if sarl:
         if len(models) != 1:
             raise ConfigError(f"a single-agent run has one model, got {len(models)}")
-        want = (global_observation(line).size + line.n_loaders, line.actions.n)
+        single = GlobalDecision(line, env_config)
+        want = (single.size, single.n_actions)
         got = _spaces(models[0])
         if got != want:
             fits = [i for i, w in enumerate(per_agent) if w == got]

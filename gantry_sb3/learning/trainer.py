@@ -31,6 +31,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 from gantry_sb3.config.files import ConfigError
 from gantry_sb3.config.run import RunConfig
 from gantry_sb3.learning.models import build_model, load_model
+from gantry_sb3.learning.players import ModelCoPlayer
 from gantry_sb3.learning.recorder import AgentEpisodeCallback, EpisodeRecorder
 from gantry_sb3.learning.rundir import (
     Checkpoint,
@@ -39,7 +40,7 @@ from gantry_sb3.learning.rundir import (
     atomic_write_text,
 )
 from gantry_sb3.learning.vec_env import ViewVecEnv
-from gantry_sb3.wrappers import AgentView, GlobalView, ModelCoPlayer, SharedLine
+from gantry_sb3.wrappers import AgentView, GlobalView, SharedLine, run_threads
 
 # learn() runs until the episode budget stops it through the callback.
 _UNBOUNDED_STEPS = 10**12
@@ -278,7 +279,7 @@ class Trainer:
         models = [self._model(i, envs[i]) for i in range(n)]
         self._share_epsilon(models)
         recorder = self._recorder(models, n)
-        errors: list[tuple[int, BaseException, str]] = []
+        failures: dict[int, tuple[BaseException, str]] = {}
 
         def on_episode(e: int, row: dict[str, Any]) -> None:
             if recorder.done:
@@ -288,41 +289,36 @@ class Trainer:
 
         recorder.on_episode = on_episode
 
-        def work(i: int) -> None:
+        def learn(i: int) -> None:
             cb = self._callback(i, recorder, views[i].action_names)
             try:
                 self._learn(models[i], cb, fresh=not self.resume)
             except BaseException as exc:
-                if not shared.closed:
-                    errors.append((i, exc, traceback.format_exc()))
-                    shared.abort(exc)
+                if shared.closed:
+                    return  # the run is stopping: what a closed line makes learn() raise is moot
+                failures[i] = (exc, traceback.format_exc())
+                shared.abort(exc)
+                raise
             finally:
                 if self._stop.is_set() or recorder.stop_requested:
                     shared.close()
 
-        threads = [
-            threading.Thread(target=work, args=(i,), name=f"agent_{i}", daemon=True)
-            for i in range(n)
-        ]
-        for th in threads:
-            th.start()
         try:
-            while any(th.is_alive() for th in threads):
-                for th in threads:
-                    th.join(timeout=0.1)
-        except KeyboardInterrupt:
-            self.request_stop()
-            shared.close()
-            for th in threads:
-                th.join()
-        if errors and isinstance(
-            errors[0][1], OSError
-        ):  # SB3's TensorBoard log, outside the recorder
-            return self._finish(recorder, error=(str(self.run_dir.tensorboard), errors[0][1]))
-        if errors:
-            i, exc, tb = errors[0]
+            # Ctrl-C: every agent stops at its next decision, then _finish checkpoints.
+            run_threads(
+                shared,
+                [lambda i=i: learn(i) for i in range(n)],
+                names=[f"agent_{i}" for i in range(n)],
+                on_interrupt=self.request_stop,
+            )
+        except BaseException as exc:
+            failed = next((i for i, (e, _) in failures.items() if e is exc), None)
+            if failed is None:
+                raise
+            if isinstance(exc, OSError):  # SB3's TensorBoard log, outside the recorder
+                return self._finish(recorder, error=(str(self.run_dir.tensorboard), exc))
             recorder.close()
-            raise TrainingError(f"agent {i} failed: {exc!r}\n{tb}") from exc
+            raise TrainingError(f"agent {failed} failed: {exc!r}\n{failures[failed][1]}") from exc
         return self._finish(recorder)
 
     def _run_alternating(self) -> EpisodeRecorder:
