@@ -44,7 +44,9 @@ def record(out: Path, episodes: int, train_episodes: int) -> None:
             "--mode", mode, "--run-dir", str(run), "--overwrite", "--no-progress",
         )  # fmt: skip
         log = (out / f"train-{mode}.log").open("w")
-        trainings.append((mode, subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)))
+        trainings.append(
+            (mode, subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env))
+        )
     names = subprocess.run(_cli("presets"), capture_output=True, text=True, check=True, env=env)
     presets = [line.split()[0] for line in names.stdout.splitlines() if line.strip()]
     results = {}
@@ -75,11 +77,11 @@ def compare(a: Path, b: Path) -> int:
     sim_a = json.loads((a / "simulate.json").read_text())
     sim_b = json.loads((b / "simulate.json").read_text())
     for key in sorted(set(sim_a) | set(sim_b)):
-        a, b = sim_a.get(key), sim_b.get(key)
-        if isinstance(a, dict) and isinstance(b, dict):
-            b = {k: v for k, v in b.items() if k in a}  # fields added since are no difference
-        if a != b:
-            diffs.append(f"simulate {key}: {a} != {b}")
+        old, new = sim_a.get(key), sim_b.get(key)
+        if isinstance(old, dict) and isinstance(new, dict):
+            new = {k: v for k, v in new.items() if k in old}  # fields added since are no difference
+        if old != new:
+            diffs.append(f"simulate {key}: {old} != {new}")
     for mode in MODES:
         rows_a = _metrics(a / f"train-{mode}" / "metrics.csv")
         rows_b = _metrics(b / f"train-{mode}" / "metrics.csv")
@@ -87,7 +89,11 @@ def compare(a: Path, b: Path) -> int:
             diffs.append(f"train {mode}: {len(rows_a)} rows != {len(rows_b)} rows")
         for ra, rb in zip(rows_a, rows_b, strict=False):
             if ra != rb:
-                changed = {k: (ra.get(k), rb.get(k)) for k in ra.keys() | rb.keys() if ra.get(k) != rb.get(k)}
+                changed = {
+                    k: (ra.get(k), rb.get(k))
+                    for k in ra.keys() | rb.keys()
+                    if ra.get(k) != rb.get(k)
+                }
                 diffs.append(f"train {mode} episode {ra.get('episode')}: {changed}")
                 break  # later rows follow from the first difference
     for line in diffs:

@@ -116,7 +116,7 @@ class Trainer:
 
     def _share_epsilon(self, models: list[BaseAlgorithm], all_drive: bool = False) -> None:
         """One ε for all agents, as in the study; in alternating mode each learner drives it."""
-        from gantry_sb3.dqn import MaskedDQN
+        from gantry_sb3.learning.dqn import MaskedDQN
 
         dqn = [m for m in models if isinstance(m, MaskedDQN)]
         if len(dqn) > 1:
