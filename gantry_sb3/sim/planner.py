@@ -61,6 +61,10 @@ class RolloutPlanner:
     :param horizon: simulated seconds each fork looks ahead (0: the base policy itself)
     :param samples: sampled futures per candidate on a stochastic line (K); 1 on a deterministic one
     :param seed: seeds the sampled futures, so a run is deterministic for a seed
+    :param margin: how much more (in parts) a fork must score than the base policy's choice
+        to be taken instead: one-step look-ahead with a truncated horizon otherwise keeps
+        deviating for small, inconsistent gains and can cycle (a loader driving to and fro,
+        seen on the all-stations line with failures)
     :param base: builds the base policy (default the heuristic)
     """
 
@@ -69,6 +73,7 @@ class RolloutPlanner:
         horizon: float = 120.0,
         samples: int = 2,
         seed: int = 0,
+        margin: float = 0.25,
         base: Callable[[], FifoController] = HeuristicController,
     ) -> None:
         if not horizon >= 0 or horizon == float("inf"):
@@ -77,6 +82,7 @@ class RolloutPlanner:
             raise ValueError(f"samples must be at least 1, got {samples}")
         self.horizon = float(horizon)
         self.samples = int(samples)
+        self.margin = float(margin)
         self.seed = seed
         self._make_base = base
         self._base = base()
@@ -113,7 +119,7 @@ class RolloutPlanner:
             if action == choice:
                 continue
             score = self._score(line, loader, action, seeds, before)
-            if score > best_score:
+            if score > best_score + (self.margin if best == choice else 0.0):
                 best, best_score = action, score
         if best != choice:
             # Go on as the winning fork did: with the base policy's bookkeeping from before its
