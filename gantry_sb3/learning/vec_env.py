@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+import numpy as np
 from stable_baselines3.common.vec_env import DummyVecEnv
-from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
+from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
 
 class ViewVecEnv(DummyVecEnv):
@@ -11,7 +12,8 @@ class ViewVecEnv(DummyVecEnv):
 
     SB3 copies the infos because an env might reuse and mutate its dicts. The project's views
     build fresh dicts and arrays on every step, so the copy only costs time: about a sixth of a
-    decision's whole cost in MaskedDQN's learning loop (measured with cProfile).
+    decision's whole cost in MaskedDQN's learning loop (measured with cProfile). A plain Box
+    observation also skips SB3's dict round trip on the way out (one array copy instead).
     """
 
     def step_wait(self) -> VecEnvStepReturn:
@@ -30,3 +32,9 @@ class ViewVecEnv(DummyVecEnv):
             self.buf_dones.copy(),
             list(self.buf_infos),
         )
+
+    def _obs_from_buf(self) -> VecEnvObs:
+        if self.keys == [None]:
+            obs: np.ndarray = self.buf_obs[None]
+            return obs.copy()
+        return super()._obs_from_buf()
