@@ -34,8 +34,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from gantry_sb3.sim.backend import Completion
-from gantry_sb3.sim.line import index_of
+from gantry_sb3.sim.backend import Completion, index_of
 from gantry_sb3.wrappers.decision import LoaderDecision
 from gantry_sb3.wrappers.shared import SharedLine
 

@@ -36,10 +36,9 @@ from gymnasium import spaces
 
 from gantry_sb3.config.env import EnvConfig
 from gantry_sb3.config.line import LineConfig
-from gantry_sb3.sim.backend import Completion
+from gantry_sb3.sim.backend import Completion, index_of
 from gantry_sb3.sim.episode import Episode
 from gantry_sb3.sim.factory import make_line
-from gantry_sb3.sim.line import index_of
 from gantry_sb3.wrappers.decision import LoaderDecision
 from gantry_sb3.wrappers.rewards import RewardCalculator
 

@@ -52,6 +52,16 @@ EMPTY, PROCESSING, FINISHED, FAILED = MachineState
 WAIT = Kind.WAIT
 
 
+# The rules by name: module-level aliases of the members (a global lookup is cheap on the hot
+# path, an enum attribute is not).
+(
+    LOAD_FULL_GRIPPER, LOAD_EMPTY_STATION, LOAD_UNFINISHED_MACHINE, LOAD_AT_CONVEYOR_OUT,
+    LOAD_NEXT_STEP_OCCUPIED, UNLOAD_EMPTY_GRIPPER, UNLOAD_AT_CONVEYOR_IN, UNLOAD_INTO_OCCUPIED,
+    UNLOAD_WRONG_STEP, DRIVE_TO_OWN_STATION, DRIVE_BEHIND_NEIGHBOUR, LOAD_NEXT_STEP_OUTSIDE_AREA,
+    DRIVE_INTO_BLOCKED_NEIGHBOUR,
+) = Restriction  # fmt: skip
+
+
 class LocalActions:
     """A loader's local action ids: drive to each station of its work area, load, unload, wait.
 
@@ -144,9 +154,9 @@ class ActionRules:
         g = line.gripper(self.loader)
         machine = line.machine
         last = self._last
-        if on[10]:
+        if on[DRIVE_TO_OWN_STATION]:
             m[pos - lo] = False
-        if on[11]:
+        if on[DRIVE_BEHIND_NEIGHBOUR]:
             if self._right >= 0:
                 p = line.loader_pos(self._right)
                 if p < acts.hi:
@@ -155,7 +165,7 @@ class ActionRules:
                 p = line.loader_pos(self._left)
                 if p > lo:
                     m[0 : p - lo] = False
-        if on[13]:
+        if on[DRIVE_INTO_BLOCKED_NEIGHBOUR]:
             me = self.loader
             if self._right >= 0 and line.blocked_by(self._right) == me:
                 m[pos + 1 - lo : acts.n_drives] = False
@@ -163,34 +173,40 @@ class ActionRules:
                 m[0 : pos - lo] = False
         # load
         if pos == last:
-            bad = on[4] or (on[1] and g >= 0)
+            bad = on[LOAD_AT_CONVEYOR_OUT] or (on[LOAD_FULL_GRIPPER] and g >= 0)
         else:
-            bad = on[1] and g >= 0
+            bad = on[LOAD_FULL_GRIPPER] and g >= 0
             if pos == 0:
-                bad = bad or (on[2] and line.ci_count == 0)
+                bad = bad or (on[LOAD_EMPTY_STATION] and line.ci_count == 0)
             else:
                 st = machine[pos]
-                bad = bad or (on[2] if st == EMPTY else on[3] and st != FINISHED)
-            if not bad and on[5]:
+                bad = bad or (
+                    on[LOAD_EMPTY_STATION]
+                    if st == EMPTY
+                    else on[LOAD_UNFINISHED_MACHINE] and st != FINISHED
+                )
+            if not bad and on[LOAD_NEXT_STEP_OCCUPIED]:
                 dests = self._dests[pos]
                 if dests:
                     bad = all(machine[d] != EMPTY for d in dests)
-            bad = bad or (on[12] and self._outside[pos])
+            bad = bad or (on[LOAD_NEXT_STEP_OUTSIDE_AREA] and self._outside[pos])
         if bad:
             m[acts.load] = False
         # unload
         if g < 0:
             bad = (
-                on[6]
-                or (on[7] and pos == 0)
-                or (on[8] and 0 < pos < last and machine[pos] != EMPTY)
+                on[UNLOAD_EMPTY_GRIPPER]
+                or (on[UNLOAD_AT_CONVEYOR_IN] and pos == 0)
+                or (on[UNLOAD_INTO_OCCUPIED] and 0 < pos < last and machine[pos] != EMPTY)
             )
         elif pos == 0:
-            bad = on[7]
+            bad = on[UNLOAD_AT_CONVEYOR_IN]
         elif pos == last:
-            bad = on[9] and g != line.n_steps
+            bad = on[UNLOAD_WRONG_STEP] and g != line.n_steps
         else:
-            bad = (on[8] and machine[pos] != EMPTY) or (on[9] and line.station_step[pos] != g)
+            bad = (on[UNLOAD_INTO_OCCUPIED] and machine[pos] != EMPTY) or (
+                on[UNLOAD_WRONG_STEP] and line.station_step[pos] != g
+            )
         if bad:
             m[acts.unload] = False
         e = self.explore

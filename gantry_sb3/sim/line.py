@@ -57,6 +57,7 @@ from gantry_sb3.sim.backend import (
     LineStats,
     MachineState,
     RewardType,
+    index_of,
 )
 from gantry_sb3.sim.episode import run_episode
 
@@ -70,29 +71,6 @@ _KIND_NAMES = tuple(kind.name.lower() for kind in (DRIVE, LOAD, UNLOAD, WAIT))  
 _heappush = heapq.heappush
 _heappop = heapq.heappop
 _tuple_new = tuple.__new__  # builds a Completion without its Python-level __new__ (per request)
-
-
-def index_of(value: object, size: int, what: str) -> int:
-    """``value`` as an index in ``0 .. size-1``, or ValueError/TypeError naming it.
-
-    Takes Python and numpy integers and 0-d or one-element integer arrays (what SB3 hands an
-    environment); a bool, a float or a negative number is refused, never rounded or wrapped.
-    """
-    if isinstance(value, (bool, np.bool_)):
-        raise TypeError(f"{what} must be an integer, got the bool {value!r}")
-    if isinstance(value, np.ndarray):
-        if value.dtype.kind not in "iu":
-            raise TypeError(f"{what} must be an integer, got an array of {value.dtype}: {value!r}")
-        if value.size != 1:
-            raise ValueError(f"{what} must be one integer, got an array of shape {value.shape}")
-        value = value.reshape(()).item()
-    elif isinstance(value, (int, np.integer)):
-        value = int(value)
-    else:
-        raise TypeError(f"{what} must be an integer, got {type(value).__name__} {value!r}")
-    if not 0 <= value < size:
-        raise ValueError(f"{what} {value} out of range 0..{size - 1}")
-    return value
 
 
 # Set in __init__ and never changed: a clone shares them.
