@@ -11,7 +11,6 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from typer.testing import CliRunner
 
-from gantry_sb3.sim import bound as bound_module
 from gantry_sb3.cli.app import app
 from gantry_sb3.config.files import load_line_config, preset_names
 from gantry_sb3.learning.evaluation import MaskedRandom
@@ -23,6 +22,7 @@ from gantry_sb3.sim import (
     LoaderConfig,
     RandomController,
 )
+from gantry_sb3.sim import bound as bound_module
 from gantry_sb3.sim.bound import percent_of_bound, throughput_bound
 from gantry_sb3.sim.generator import generate_line
 from gantry_sb3.wrappers import EnvConfig
