@@ -31,6 +31,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from gantry_sb3.config.files import ConfigError
+from gantry_sb3.learning.players import accepts_masks
 from gantry_sb3.learning.rundir import RunDirectory, read_metrics
 
 if TYPE_CHECKING:
@@ -143,15 +144,6 @@ def delivery_intervals(deliveries: Sequence[float], until: float) -> tuple[np.nd
 
 
 # ---- validation -------------------------------------------------------------------------------
-def _accepts_masks(model: Any) -> bool:
-    import inspect
-
-    try:
-        return "action_masks" in inspect.signature(model.predict).parameters
-    except (TypeError, ValueError):
-        return False
-
-
 def _load_models(tr: TrainingRun, which: Which) -> list[Any]:
     from gantry_sb3.learning.models import load_model
 
@@ -206,7 +198,7 @@ def _validate_global_view(
     env = GlobalView(tr.config.line, env_config)
     local = [LocalActions(env.line, i) for i in range(env.n_loaders)]
     counts: list[Counter[int]] = [Counter() for _ in local]
-    masks = _accepts_masks(model)
+    masks = accepts_masks(model)
     first: list[float] | None = None
     for ep in range(episodes):
         obs, _ = env.reset(seed=seed + ep)
