@@ -88,12 +88,14 @@ class RolloutPlanner:
         self._base = base()
         self._rng = np.random.default_rng(seed)
         self._stochastic = False
+        self._deviated: list[bool] = []
         self.rollouts = 0  # forks played, for the benchmark's cost figures
 
     def reset(self, line: Line) -> None:
         self._base = self._make_base()
         self._base.reset(line)
         self._rng = np.random.default_rng(self.seed)
+        self._deviated = [False] * line.n_loaders
         cfg = line.layout.config
         self._stochastic = (
             isinstance(cfg.arrival_interval, tuple)
@@ -104,7 +106,10 @@ class RolloutPlanner:
     def decide(self, line: Line, loader: int) -> int:
         # The base policy decides on every request, so its bookkeeping (reservations) follows
         # the line as it would on its own, and its choice is the default.
-        if self.horizon <= 0:
+        if self.horizon <= 0 or self._deviated[loader]:
+            # After a deviation the loader follows the base policy once: a truncated look-ahead
+            # can otherwise chain deviations into a cycle that never does the work.
+            self._deviated[loader] = False
             return self._base.decide(line, loader)
         before = copy.deepcopy(self._base)  # alternatives are played without its new plan
         choice = self._base.decide(line, loader)
@@ -122,6 +127,7 @@ class RolloutPlanner:
             if score > best_score + (self.margin if best == choice else 0.0):
                 best, best_score = action, score
         if best != choice:
+            self._deviated[loader] = True
             # Go on as the winning fork did: with the base policy's bookkeeping from before its
             # own choice, so the line's future is the one that was scored.
             self._base = before
