@@ -257,3 +257,25 @@ def test_masked_random_picks_only_allowed_actions() -> None:
         rules[i].update()
         assert rules[i].rules.mask[rules[i].actions.to_local(action)]
         line.apply(i, action)
+
+
+def test_evaluate_with_the_planner_as_a_baseline(runs: dict[str, Path]) -> None:
+    result = CliRunner().invoke(
+        app,
+        [
+            "evaluate",
+            str(runs["threaded"]),
+            "--episodes",
+            "1",
+            "--hours",
+            "0.1",
+            "--rollout",
+            "--json",
+        ],
+    )
+    assert result.exit_code == 0, result.output
+    d = json.loads(result.stdout.splitlines()[-1])
+    bound = d["upper_bound_per_hour"]
+    assert 0 <= d["rollout_throughput_per_hour"]["max"] <= bound
+    for name in ("learned", "fifo", "heuristic", "rollout"):
+        assert 0 <= d["percent_of_bound"][name] <= 100

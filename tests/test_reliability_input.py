@@ -7,6 +7,8 @@ overwritten file, a wrong message) and fails on the code before the fix.
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 import threading
 import zipfile
 from pathlib import Path
@@ -461,3 +463,35 @@ def test_pettingzoo_ends_on_a_request_at_the_horizon() -> None:
     assert env._cumulative_rewards["loader_0"] == 1.0
     assert env.infos["loader_0"]["reward_type"] == "LOAD"
     assert env.infos["loader_0"]["duration"] == 3.0
+
+
+@pytest.mark.parametrize(
+    ("args", "names"),
+    [
+        (["simulate", "--episodes", "0"], "--episodes"),
+        (["simulate", "--hours", "nan"], "--hours"),
+        (["simulate", "--bogus"], "--bogus"),
+        (["train", "--mode", "sideways"], "--mode"),
+    ],
+)
+def test_bad_options_are_one_line_from_the_console_entry(args: list[str], names: str) -> None:
+    # Click's own refusals (ranges, unknown options, choices) used to print a usage line and a
+    # framed box; through the console entry they are one line like every other refusal.
+    done = subprocess.run(
+        [sys.executable, "-m", "gantry_sb3", *args], capture_output=True, text=True, timeout=120
+    )
+    lines = done.stderr.strip().splitlines()
+    assert done.returncode == 2 and len(lines) == 1, done.stderr
+    assert lines[0].startswith("error: gantry-sb3 ") and names in lines[0]
+
+
+def test_simulate_reports_percent_of_the_bound_and_none_where_it_is_zero() -> None:
+    runner = CliRunner()
+    long = runner.invoke(app, ["simulate", "--episodes", "1", "--hours", "0.5", "--json"])
+    short = runner.invoke(app, ["simulate", "--episodes", "1", "--hours", "0.01", "--json"])
+    out, zero = json.loads(long.stdout), json.loads(short.stdout)
+    assert 0 < out["percent_of_bound"] <= 100
+    assert out["percent_of_bound"] == pytest.approx(
+        100 * out["throughput_per_hour"]["mean"] / out["bound_per_hour"]
+    )
+    assert zero["bound_per_hour"] == 0 and zero["percent_of_bound"] is None

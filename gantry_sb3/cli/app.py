@@ -42,6 +42,17 @@ app.command("sweep", help="Grid over seeds and config keys on Ray Tune; aggregat
 
 def main() -> None:  # pragma: no cover - console entry
     try:
-        app()
-    except KeyboardInterrupt:
+        code = app(prog_name="gantry-sb3", standalone_mode=False)
+    except typer.TyperException as exc:  # click's errors, as typer vendors them
+        if type(exc).__name__ == "NoArgsIsHelpError":
+            exc.show()  # the help text, as a bare `gantry-sb3` has always shown
+        else:
+            # A bad option or value: one line naming it, like every other refusal (click's
+            # own message spans a usage line and a framed box).
+            ctx = getattr(exc, "ctx", None)
+            where = f"{ctx.command_path}: " if ctx is not None else ""
+            typer.echo(f"error: {where}{' '.join(exc.format_message().split())}", err=True)
+        sys.exit(exc.exit_code)
+    except (KeyboardInterrupt, typer.Abort):
         sys.exit(130)
+    sys.exit(code if isinstance(code, int) else 0)

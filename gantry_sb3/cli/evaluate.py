@@ -17,6 +17,8 @@ from gantry_sb3.cli.options import (
     check_hours,
     check_seed,
     fail,
+    of_bound,
+    of_bound_text,
 )
 from gantry_sb3.config.files import ConfigError
 
@@ -123,14 +125,14 @@ def evaluate_command(
         "random_throughput_per_hour": random.throughput_per_hour.as_dict(),
         "upper_bound_per_hour": bound.per_hour,
         "percent_of_bound": {
-            "learned": bound.percent(learned.throughput_per_hour.mean),
-            "fifo": bound.percent(fifo.throughput_per_hour.mean),
-            "heuristic": bound.percent(heuristic.throughput_per_hour.mean),
+            "learned": of_bound(bound, learned.throughput_per_hour.mean),
+            "fifo": of_bound(bound, fifo.throughput_per_hour.mean),
+            "heuristic": of_bound(bound, heuristic.throughput_per_hour.mean),
         },
     }
     if planner is not None:
         out["rollout_throughput_per_hour"] = planner.throughput_per_hour.as_dict()
-        out["percent_of_bound"]["rollout"] = bound.percent(planner.throughput_per_hour.mean)
+        out["percent_of_bound"]["rollout"] = of_bound(bound, planner.throughput_per_hour.mean)
     saved = _save_evaluation(run, model.value, out) if run is not None else None
     if json_out:
         typer.echo(json.dumps({**out, "saved_to": saved[0] if saved else None}))
@@ -139,11 +141,11 @@ def evaluate_command(
         f"{len(models)} model(s), {episodes} episode(s) of {hours:g} h, seeds {seed}..{seed + episodes - 1}"
     )
 
-    def of_bound(summary: Any) -> str:
-        return f"  ({bound.percent(summary.mean):.1f}% of the bound)"
+    def of_bound_line(summary: Any) -> str:
+        return f"  {of_bound_text(bound, summary.mean)}"
 
     typer.echo(
-        f"learned    {learned.throughput_per_hour} parts/h{of_bound(learned.throughput_per_hour)}"
+        f"learned    {learned.throughput_per_hour} parts/h{of_bound_line(learned.throughput_per_hour)}"
     )
     for i, (a, inv, blk) in enumerate(
         zip(
@@ -156,13 +158,13 @@ def evaluate_command(
         typer.echo(
             f"  loader {i + 1}: {a:.0f} actions/h, {inv:.1f} invalid/h, blocked {100 * blk:.1f}% of the time"
         )
-    typer.echo(f"fifo       {fifo.throughput_per_hour}{of_bound(fifo.throughput_per_hour)}")
+    typer.echo(f"fifo       {fifo.throughput_per_hour}{of_bound_line(fifo.throughput_per_hour)}")
     typer.echo(
-        f"heuristic  {heuristic.throughput_per_hour}{of_bound(heuristic.throughput_per_hour)}"
+        f"heuristic  {heuristic.throughput_per_hour}{of_bound_line(heuristic.throughput_per_hour)}"
     )
     if planner is not None:
         typer.echo(
-            f"rollout    {planner.throughput_per_hour}{of_bound(planner.throughput_per_hour)}"
+            f"rollout    {planner.throughput_per_hour}{of_bound_line(planner.throughput_per_hour)}"
         )
     typer.echo(f"random     {random.throughput_per_hour} (masked)")
     typer.echo(f"bound      {bound.per_hour:.1f} ({bound.binding})")

@@ -10,7 +10,7 @@ import math
 from collections.abc import Iterable
 from enum import Enum
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, NoReturn, get_args
+from typing import TYPE_CHECKING, Annotated, Any, NoReturn, get_args
 
 import typer
 
@@ -65,3 +65,16 @@ def check_hours(hours: float) -> None:
 def check_seed(seed: int) -> None:
     if seed < 0:  # numpy's seed sequences take no negative entropy
         fail(f"--seed must be 0 or more, got {seed}")
+
+
+def of_bound(bound: Any, throughput_per_hour: float) -> float | None:
+    """A throughput as % of the bound for JSON: None where the bound is 0 (JSON has no nan)."""
+    pct = bound.percent(throughput_per_hour)
+    return pct if math.isfinite(pct) else None
+
+
+def of_bound_text(bound: Any, throughput_per_hour: float) -> str:
+    pct = of_bound(bound, throughput_per_hour)
+    if pct is None:
+        return "(no part can be finished in so short an episode: the bound is 0)"
+    return f"({pct:.1f}% of the bound {bound.per_hour:.1f})"

@@ -17,6 +17,8 @@ from gantry_sb3.cli.options import (
     choice_enum,
     fail,
     line_config,
+    of_bound,
+    of_bound_text,
 )
 
 if TYPE_CHECKING:
@@ -115,7 +117,7 @@ def simulate_command(
                 sum(r.blocked_time[i] for r in results) / episodes for i in range(line.n_loaders)
             ],
             "bound_per_hour": bound.per_hour,
-            "percent_of_bound": bound.percent(tput.mean),
+            "percent_of_bound": of_bound(bound, tput.mean),
         }
         if policy.value == "rollout":
             out.update(horizon=horizon, samples=samples)
@@ -124,9 +126,7 @@ def simulate_command(
     typer.echo(
         f"policy {policy.value}, {episodes} episode(s) of {hours:g} h, seeds {seed}..{seed + episodes - 1}"
     )
-    typer.echo(
-        f"throughput/h   {tput}  ({bound.percent(tput.mean):.1f}% of the bound {bound.per_hour:.1f})"
-    )
+    typer.echo(f"throughput/h   {tput}  {of_bound_text(bound, tput.mean)}")
     typer.echo(f"finished parts {finished}")
     for i, a in enumerate(per_loader):
         typer.echo(f"loader {i + 1}: {a:.0f} actions/h")
