@@ -106,7 +106,7 @@ class RolloutPlanner:
     def decide(self, line: Line, loader: int) -> int:
         # The base policy decides on every request, so its bookkeeping (reservations) follows
         # the line as it would on its own, and its choice is the default.
-        if self.horizon <= 0 or self._deviated[loader]:
+        if self.horizon <= 0 or self._deviated[loader] or self._contended(line, loader):
             # After a deviation the loader follows the base policy once: a truncated look-ahead
             # can otherwise chain deviations into a cycle that never does the work.
             self._deviated[loader] = False
@@ -132,6 +132,19 @@ class RolloutPlanner:
             # own choice, so the line's future is the one that was scored.
             self._base = before
         return best
+
+    @staticmethod
+    def _contended(line: Line, loader: int) -> bool:
+        """Whether the loader is in a track conflict with a neighbour (one blocked the other).
+
+        There the base policy's give-way rule keeps the line going; scored forks, which each
+        resolve the conflict a little differently, were seen to keep re-entering it instead.
+        """
+        if line.completion[loader].blocked or line.is_blocking(loader):
+            return True
+        return any(
+            0 <= j < line.n_loaders and line.completion[j].blocked for j in (loader - 1, loader + 1)
+        )
 
     def _score(
         self,
