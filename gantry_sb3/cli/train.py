@@ -225,8 +225,9 @@ def _train(cfg: RunConfig, run: RunDirectory, resume: bool, progress: bool) -> N
             fail(str(exc))
         except OSError as exc:
             fail(f"cannot write {describe_os_error(exc)}; {resume_hint()}", code=1)
+        what = "validated" if rec.validate is not None else "moving average"
         best = (
-            f"best moving average {rec.best_score:.1f}/h at episode {rec.best_episode}"
+            f"best {what} {rec.best_score:.1f}/h at episode {rec.best_episode}"
             if rec.best_episode > 0
             else "no best (too few episodes)"
         )

@@ -68,6 +68,17 @@ class TrainingConfig(_Strict):
         "untrained greedy co-player may block the learner's loader for whole episodes)",
     )
     seed: int = Field(default=0, ge=0, le=MAX_SEED)
+    best_by: Literal["validation", "moving_average"] = Field(
+        default="validation",
+        description="how best.zip is chosen: 'validation', greedy masked episodes on fixed seeds "
+        "every validate_every episodes (and at the end); 'moving_average', the study's best "
+        "best_window-episode moving average of the training throughput",
+    )
+    validate_every: PositiveInt = 50
+    validation_episodes: PositiveInt = 3
+    validation_minutes: PositiveFloat = Field(
+        default=60.0, description="simulated minutes of each validation episode"
+    )
     best_window: PositiveInt = 10
     best_tie_break_actions: bool = Field(
         default=False, description="among equal best moving averages, prefer fewer actions"

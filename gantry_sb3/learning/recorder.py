@@ -56,6 +56,8 @@ class EpisodeRecorder:
         best_state: dict[str, Any] | None = None,
         epsilon: Callable[[], float] = lambda: float("nan"),
         on_episode: Callable[[int, dict[str, Any]], None] | None = None,
+        validate: Callable[[], float] | None = None,
+        validate_every: int = 50,
         tensorboard: bool = True,
     ) -> None:
         self.run = run
@@ -69,6 +71,10 @@ class EpisodeRecorder:
         self.save_replay = save_replay
         self.epsilon = epsilon
         self.on_episode = on_episode
+        # With a validator, best.zip is the best validated model, not the best moving average.
+        self.validate = validate
+        self.validate_every = validate_every
+        self.last_validation: tuple[int, float] | None = None  # (episode, throughput per hour)
         best = best_state or {}
         # None: not reached yet (a checkpoint before the first moving average)
         score, actions = best.get("best_score"), best.get("best_actions")
@@ -166,7 +172,10 @@ class EpisodeRecorder:
                 tb.add_scalar(f"line/blocked_seconds/loader_{i}", st.blocked_time[i], e)
             tb.flush()
         self.recent.append((st.throughput_per_hour, actions_total))
-        self._maybe_save_best(e)
+        if self.validate is None:
+            self._maybe_save_best(e)
+        elif e % self.validate_every == 0 or self.done:
+            self._validate(e)
         if e % self.checkpoint_every == 0 and not self.done:
             self.checkpoint()
         if self.on_episode is not None:
@@ -189,6 +198,21 @@ class EpisodeRecorder:
             )
             # Only once every agent's best.zip is in place: the state names their episode.
             self.best_score, self.best_actions, self.best_episode = score, actions, e
+
+    def _validate(self, e: int) -> None:
+        """Validate the current models; keep them as best if they beat every earlier validation."""
+        assert self.validate is not None
+        score = float(self.validate())
+        self.last_validation = (e, score)
+        if self._tb is not None:
+            self._tb.add_scalar("line/validated_throughput_per_hour", score, e)
+            self._tb.flush()
+        if score > self.best_score:  # ties keep the earlier model
+            self._writing = "the best models"
+            save_models_atomic(
+                [(model, self.run.model_path(i, "best")) for i, model in enumerate(self.models)]
+            )
+            self.best_score, self.best_actions, self.best_episode = score, np.inf, e
 
     def state(self) -> dict[str, Any]:
         return {

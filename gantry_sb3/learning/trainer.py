@@ -42,6 +42,9 @@ from gantry_sb3.learning.rundir import (
 from gantry_sb3.learning.vec_env import ViewVecEnv
 from gantry_sb3.wrappers import AgentView, GlobalView, SharedLine, run_threads
 
+# Seeds of the validations during training: apart from `evaluate`'s (10,000 on), so the final
+# validation judges on episodes the selection never saw.
+VALIDATION_SEED = 1_000_000
 # learn() runs until the episode budget stops it through the callback.
 _UNBOUNDED_STEPS = 10**12
 
@@ -164,6 +167,8 @@ class Trainer:
             best_state=self.state,
             epsilon=self._epsilon(models),
             on_episode=self.on_episode,
+            validate=self._validator(models),
+            validate_every=t.validate_every,
         )
         if self.checkpoint is None:
             try:
@@ -172,6 +177,27 @@ class Trainer:
                 recorder.close()
                 raise
         return recorder
+
+    def _validator(self, models: list[BaseAlgorithm]) -> Callable[[], float] | None:
+        """Greedy, masked validation of the current models on fixed seeds (best_by: validation)."""
+        t = self.cfg.training
+        if t.best_by != "validation":
+            return None
+        from gantry_sb3.learning.evaluation import evaluate_agents
+
+        def validate() -> float:
+            result = evaluate_agents(
+                models,
+                self.cfg.line,
+                self.cfg.env,
+                t.sarl,
+                episodes=t.validation_episodes,
+                hours=t.validation_minutes / 60.0,
+                seed=VALIDATION_SEED,
+            )
+            return result.throughput_per_hour.mean
+
+        return validate
 
     def _callback(
         self, i: int, recorder: EpisodeRecorder, names: list[str]
