@@ -17,11 +17,13 @@ end of a running machine's processing, is known to the forks, as it is to the he
 from __future__ import annotations
 
 import copy
+import math
 from collections.abc import Callable
 
 import numpy as np
 
 from gantry_sb3.sim.backend import MachineState
+from gantry_sb3.sim.bound import throughput_bound
 from gantry_sb3.sim.controllers import FifoController, HeuristicController
 from gantry_sb3.sim.episode import Episode
 from gantry_sb3.sim.line import Line
@@ -65,6 +67,11 @@ class RolloutPlanner:
         to be taken instead: one-step look-ahead with a truncated horizon otherwise keeps
         deviating for small, inconsistent gains and can cycle (a loader driving to and fro,
         seen on the all-stations line with failures)
+    :param stall_seconds: a watchdog: when no part has been delivered for this long, every
+        loader follows the base policy until the next delivery (scored forks can still lead the
+        line into a hold-up that the base policy itself would not enter, seen on failure lines).
+        Default: five of the line's fastest possible cycles (from the proven bound's long-run
+        rate), at least a minute
     :param base: builds the base policy (default the heuristic)
     """
 
@@ -74,6 +81,7 @@ class RolloutPlanner:
         samples: int = 2,
         seed: int = 0,
         margin: float = 0.25,
+        stall_seconds: float | None = None,
         base: Callable[[], FifoController] = HeuristicController,
     ) -> None:
         if not horizon >= 0 or horizon == float("inf"):
@@ -83,12 +91,15 @@ class RolloutPlanner:
         self.horizon = float(horizon)
         self.samples = int(samples)
         self.margin = float(margin)
+        self._stall_given = stall_seconds
+        self.stall_seconds = math.inf if stall_seconds is None else float(stall_seconds)
         self.seed = seed
         self._make_base = base
         self._base = base()
         self._rng = np.random.default_rng(seed)
         self._stochastic = False
         self._deviated: list[bool] = []
+        self._finished, self._progress_at = 0, 0.0
         self.rollouts = 0  # forks played, for the benchmark's cost figures
 
     def reset(self, line: Line) -> None:
@@ -96,7 +107,12 @@ class RolloutPlanner:
         self._base.reset(line)
         self._rng = np.random.default_rng(self.seed)
         self._deviated = [False] * line.n_loaders
+        self._finished, self._progress_at = line.finished, line.time
         cfg = line.layout.config
+        if self._stall_given is None:
+            rate = throughput_bound(cfg, 3600.0).long_run_per_hour
+            cycle = 3600.0 / rate if 0 < rate < math.inf else 60.0
+            self.stall_seconds = max(60.0, 5.0 * cycle)
         self._stochastic = (
             isinstance(cfg.arrival_interval, tuple)
             or cfg.processing_spread > 0
@@ -106,7 +122,10 @@ class RolloutPlanner:
     def decide(self, line: Line, loader: int) -> int:
         # The base policy decides on every request, so its bookkeeping (reservations) follows
         # the line as it would on its own, and its choice is the default.
-        if self.horizon <= 0 or self._deviated[loader] or self._contended(line, loader):
+        if line.finished != self._finished:  # progress: the watchdog starts again
+            self._finished, self._progress_at = line.finished, line.time
+        stalled = line.time - self._progress_at > self.stall_seconds
+        if self.horizon <= 0 or self._deviated[loader] or stalled or self._contended(line, loader):
             # After a deviation the loader follows the base policy once: a truncated look-ahead
             # can otherwise chain deviations into a cycle that never does the work.
             self._deviated[loader] = False
