@@ -127,3 +127,21 @@ def test_bad_planner_options_are_refused() -> None:
         RolloutPlanner(horizon=float("inf"))
     with pytest.raises(ValueError, match="samples"):
         RolloutPlanner(samples=0)
+
+
+def test_watchdog_hands_a_stalled_line_to_the_base_policy() -> None:
+    # stall_seconds 0: the line counts as stalled from the first request on, so the planner
+    # plays the heuristic throughout although it looks ahead.
+    cfg = load_line_config("exp5-failures-restricted")
+    base = run_episode(make_line(cfg, 4), HeuristicController(), 900.0)
+    planner = RolloutPlanner(horizon=60.0, stall_seconds=0.0)
+    plan = run_episode(make_line(cfg, 4), planner, 900.0)
+    assert plan.deliveries == base.deliveries and planner.rollouts == 0
+
+
+def test_default_watchdog_follows_the_lines_fastest_cycle() -> None:
+    line = make_line(LineConfig(), 0)
+    planner = RolloutPlanner()
+    planner.reset(line)
+    cycle = 3600.0 / throughput_bound(LineConfig(), 3600.0).long_run_per_hour
+    assert planner.stall_seconds == pytest.approx(max(60.0, 5 * cycle))

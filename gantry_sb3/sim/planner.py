@@ -124,7 +124,7 @@ class RolloutPlanner:
         # the line as it would on its own, and its choice is the default.
         if line.finished != self._finished:  # progress: the watchdog starts again
             self._finished, self._progress_at = line.finished, line.time
-        stalled = line.time - self._progress_at > self.stall_seconds
+        stalled = line.time - self._progress_at >= self.stall_seconds
         if self.horizon <= 0 or self._deviated[loader] or stalled or self._contended(line, loader):
             # After a deviation the loader follows the base policy once: a truncated look-ahead
             # can otherwise chain deviations into a cycle that never does the work.
