@@ -79,7 +79,7 @@ def main() -> None:
     )
     rows = [
         cols + " | learned | bound | best % of bound |",
-        "|---" * (5 + 3 * len(args.horizon)) + "|",
+        "|---" * (6 + 3 * len(args.horizon)) + "|",
     ]
     for preset in presets:
         cfg = load_line_config(preset)
