@@ -4,8 +4,9 @@ At each request, :class:`RolloutPlanner` tries every action the simulator would 
 the requesting loader (plus wait): it forks the line (:meth:`~gantry_sb3.sim.line.Line.clone`),
 starts the action on the fork, lets a base policy (the heuristic) decide for every loader for
 ``horizon`` simulated seconds, and scores the outcome by parts finished plus the progress of the
-workpieces in the line. The best score wins; the base policy's own choice wins every tie, so at
-horizon 0 the planner *is* the base policy.
+workpieces in the line. The best score wins if it beats the base policy's own choice by a
+margin, so at horizon 0 the planner *is* the base policy. It needs the built-in line's exact
+fork, so it plays :class:`~gantry_sb3.sim.line.Line`, not any backend.
 
 On a stochastic line (random arrivals or processing times, failures) the forks must not peek at
 the line's real future: each candidate is scored on ``samples`` futures whose random streams are
@@ -88,6 +89,8 @@ class RolloutPlanner:
             raise ValueError(f"horizon must be a finite number of seconds >= 0, got {horizon}")
         if samples < 1:
             raise ValueError(f"samples must be at least 1, got {samples}")
+        if not margin >= 0:
+            raise ValueError(f"margin must be a number of parts >= 0, got {margin}")
         self.horizon = float(horizon)
         self.samples = int(samples)
         self.margin = float(margin)
@@ -126,8 +129,8 @@ class RolloutPlanner:
             self._finished, self._progress_at = line.finished, line.time
         stalled = line.time - self._progress_at >= self.stall_seconds
         if self.horizon <= 0 or self._deviated[loader] or stalled or self._contended(line, loader):
-            # After a deviation the loader follows the base policy once: a truncated look-ahead
-            # can otherwise chain deviations into a cycle that never does the work.
+            # The guards (see the parameters): once after a deviation (a truncated look-ahead
+            # can chain deviations into a cycle), a stalled line, a track conflict.
             self._deviated[loader] = False
             return self._base.decide(line, loader)
         before = copy.deepcopy(self._base)  # alternatives are played without its new plan
