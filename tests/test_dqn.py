@@ -262,6 +262,35 @@ def test_target_uses_masked_max(duration_discount: bool) -> None:
     assert abs(y[0] - (0.5 + g0 * 5.0)) > 1.0  # what an unmasked max would give
 
 
+def test_double_q_target_values_the_online_networks_masked_choice() -> None:
+    model = masked_dqn(WorkedExampleEnv(), gamma=0.9, double_q=True)
+    _constant_target_net(model, [5.0, 1.0, 3.0])  # Q(s', ·; θ⁻) = [5, 1, 3]
+    online = model.q_net.q_net[-1]
+    with th.no_grad():
+        online.weight.zero_()
+        online.bias.copy_(th.tensor([9.0, 4.0, 2.0]))  # Q(s', ·; θ): picks 0, else 1
+    obs = th.eye(4)[[A, B]]
+    batch = MaskedReplayBufferSamples(
+        observations=obs,
+        actions=th.tensor([[0], [1]]),
+        next_observations=obs,
+        dones=th.zeros(2, 1),
+        rewards=th.tensor([[0.5], [0.5]]),
+        discounts=th.tensor([[0.9], [0.9]]),
+        penalties=th.zeros(2, 3),
+        # row 0: nothing restricted, the online net picks 0; row 1: 0 restricted, it picks 1
+        next_penalties=th.tensor([[0.0, 0.0, 0.0], [100.0, 0.0, 0.0]]),
+    )
+    y = model._td_target(batch).squeeze(1).numpy()
+    # The target network values the online choice: 5 for action 0, 1 for action 1, where the
+    # plain masked max would take 5 and 3.
+    np.testing.assert_allclose(y, [0.5 + 0.9 * 5.0, 0.5 + 0.9 * 1.0], rtol=1e-6)
+    model.double_q = False
+    np.testing.assert_allclose(
+        model._td_target(batch).squeeze(1).numpy(), [0.5 + 0.9 * 5.0, 0.5 + 0.9 * 3.0], rtol=1e-6
+    )
+
+
 def _add_transition(buf: MaskedReplayBuffer, duration: float) -> None:
     obs = np.eye(4, dtype=np.float32)[[A]]
     buf.add(

@@ -51,6 +51,9 @@ class AgentConfig(_Strict):
     train_freq: PositiveInt = 20
     target_update_episodes: PositiveInt = 10
     fast_inference: bool = True
+    double_q: bool = Field(
+        default=False, description="dqn: Double DQN targets with the penalty mask (not the study's)"
+    )
     ppo_learning_rate: PositiveFloat = 3e-4
     ppo_n_steps: PositiveInt = 1024
     ppo_batch_size: PositiveInt = 64

@@ -406,6 +406,8 @@ class MaskedDQN(DQN):
         sharing an ε (or for all, if the trainer sets ``epsilon.value`` itself)
     :param fast_inference: pick actions with a numpy forward pass when the Q-network is a plain
         MLP on a Box observation (same actions as torch, several times faster per decision)
+    :param double_q: Double DQN targets (the online network picks the next action, the target
+        network values it), with the penalty on both; off by default, as in the study
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
@@ -428,6 +430,7 @@ class MaskedDQN(DQN):
         epsilon: SharedEpsilon | None = None,
         drive_exploration: bool = True,
         fast_inference: bool = True,
+        double_q: bool = False,
         _init_setup_model: bool = True,
         **kwargs: Any,
     ) -> None:
@@ -459,6 +462,7 @@ class MaskedDQN(DQN):
         self.exploration_decay = exploration_decay
         self.drive_exploration = drive_exploration
         self.fast_inference = fast_inference
+        self.double_q = double_q
         # Gradient steps owed to the study's cadence, consumed by the next train() call
         self._due_gradient_steps = 0
         self._n_episodes = 0
@@ -794,13 +798,22 @@ class MaskedDQN(DQN):
         """
         y = r + γ' · max_a [Q(s', a; θ⁻) − P(s', a)]: DQN's target with the penalty in the max;
         γ' is the sample's discount γ^d, or γ per step when the buffer gives none (as in DQN).
+        With ``double_q`` the max becomes Q(s', a*; θ⁻) − P(s', a*), a* = argmax_a [Q(s', a; θ)
+        − P(s', a)].
         """
         discounts = replay_data.discounts if replay_data.discounts is not None else self.gamma
         with th.no_grad():
             next_q_values = (
                 self.q_net_target(replay_data.next_observations) - replay_data.next_penalties
             )
-            next_q_values = next_q_values.amax(dim=1, keepdim=True)
+            if self.double_q:
+                # Double DQN: the online network picks a*, the target network values it; both
+                # on Q − P, so a restricted action is never the one bootstrapped from.
+                online = self.q_net(replay_data.next_observations) - replay_data.next_penalties
+                best = online.argmax(dim=1, keepdim=True)
+                next_q_values = th.gather(next_q_values, dim=1, index=best)
+            else:
+                next_q_values = next_q_values.amax(dim=1, keepdim=True)
             # th.rsub: 1 − dones without Tensor.__rsub__'s Python wrapper (~4 µs)
             not_done = th.rsub(replay_data.dones, 1)
             return replay_data.rewards + not_done * discounts * next_q_values

@@ -66,6 +66,7 @@ def build_model(
             target_update_episodes=agent.target_update_episodes,
             exploration_decay=agent.epsilon_decay,
             fast_inference=agent.fast_inference,
+            double_q=agent.double_q,
             **replay,
             **common,
         )
