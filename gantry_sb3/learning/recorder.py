@@ -192,12 +192,7 @@ class EpisodeRecorder:
             self.tie_break_actions and score == self.best_score and actions < self.best_actions
         )
         if better:
-            self._writing = "the best models"
-            save_models_atomic(
-                [(model, self.run.model_path(i, "best")) for i, model in enumerate(self.models)]
-            )
-            # Only once every agent's best.zip is in place: the state names their episode.
-            self.best_score, self.best_actions, self.best_episode = score, actions, e
+            self._save_best(score, actions, e)
 
     def _validate(self, e: int) -> None:
         """Validate the current models; keep them as best if they beat every earlier validation."""
@@ -208,11 +203,15 @@ class EpisodeRecorder:
             self._tb.add_scalar("line/validated_throughput_per_hour", score, e)
             self._tb.flush()
         if score > self.best_score:  # ties keep the earlier model
-            self._writing = "the best models"
-            save_models_atomic(
-                [(model, self.run.model_path(i, "best")) for i, model in enumerate(self.models)]
-            )
-            self.best_score, self.best_actions, self.best_episode = score, np.inf, e
+            self._save_best(score, np.inf, e)
+
+    def _save_best(self, score: float, actions: float, e: int) -> None:
+        self._writing = "the best models"
+        save_models_atomic(
+            [(model, self.run.model_path(i, "best")) for i, model in enumerate(self.models)]
+        )
+        # Only once every agent's best.zip is in place: the state names their episode.
+        self.best_score, self.best_actions, self.best_episode = score, actions, e
 
     def state(self) -> dict[str, Any]:
         return {
