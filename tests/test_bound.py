@@ -23,7 +23,7 @@ from gantry_sb3.sim import (
     RandomController,
 )
 from gantry_sb3.sim import bound as bound_module
-from gantry_sb3.sim.bound import percent_of_bound, throughput_bound
+from gantry_sb3.sim.bound import throughput_bound
 from gantry_sb3.sim.generator import generate_line
 from gantry_sb3.wrappers import EnvConfig
 
@@ -154,7 +154,7 @@ def test_the_certificate_equals_the_linear_programme() -> None:
 def test_percent_of_bound() -> None:
     b = throughput_bound(load_line_config("exp2-restricted"), 7200.0)
     assert b.percent(86.25) == pytest.approx(50.0)
-    assert percent_of_bound(172.5, b) == pytest.approx(100.0)
+    assert b.percent(172.5) == pytest.approx(100.0)
     assert math.isnan(throughput_bound(SINGLE, 10.0).percent(0.0))
 
 

@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from gantry_sb3.cli.options import ConfigOpt, JsonOpt, PresetOpt, fail, line_config
+from gantry_sb3.cli.options import ConfigOpt, JsonOpt, PresetOpt, check_hours, line_config
 
 
 def bound_command(
@@ -20,8 +20,7 @@ def bound_command(
     """Upper bound on the parts any controller can finish in an episode; each term, see docs/bound.md."""
     from gantry_sb3.sim.bound import throughput_bound
 
-    if not (math.isfinite(hours) and hours > 0):
-        fail(f"--hours must be a positive finite number of hours, got {hours}")
+    check_hours(hours)
     cfg = line_config(preset, config)
     b = throughput_bound(cfg, hours * 3600.0)
     if json_out:

@@ -58,8 +58,8 @@ def line_config(preset: str | None, config: Path | None) -> LineConfig:
 
 
 def check_hours(hours: float) -> None:
-    if not math.isfinite(hours):
-        fail(f"--hours must be a finite number of hours, got {hours}")
+    if not (math.isfinite(hours) and hours > 0):
+        fail(f"--hours must be a positive finite number of hours, got {hours}")
 
 
 def check_seed(seed: int) -> None:

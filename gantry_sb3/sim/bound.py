@@ -101,11 +101,6 @@ def _finite_or_none(x: float) -> float | None:
     return x if math.isfinite(x) else None
 
 
-def percent_of_bound(throughput_per_hour: float, bound: ThroughputBound) -> float:
-    """``bound.percent(throughput_per_hour)``: throughput as percent of the upper bound."""
-    return bound.percent(throughput_per_hour)
-
-
 # ---------------------------------------------------------------------------------------
 # The line as the bound sees it
 # ---------------------------------------------------------------------------------------
