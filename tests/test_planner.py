@@ -145,3 +145,12 @@ def test_default_watchdog_follows_the_lines_fastest_cycle() -> None:
     planner.reset(line)
     cycle = 3600.0 / throughput_bound(LineConfig(), 3600.0).long_run_per_hour
     assert planner.stall_seconds == pytest.approx(max(60.0, 5 * cycle))
+
+
+def test_the_cli_states_the_planners_defaults() -> None:
+    # The CLI keeps its own copy (it starts without importing the simulator): they must agree.
+    from gantry_sb3.cli import simulate
+
+    planner = RolloutPlanner()
+    assert planner.horizon == simulate.DEFAULT_HORIZON
+    assert planner.samples == simulate.DEFAULT_SAMPLES
