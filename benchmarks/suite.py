@@ -92,7 +92,8 @@ QUICK = ["exp2-restricted", "sarl-1-loader"]
 
 def slug(e: Entry) -> str:
     extra = "-".join(f"{k}-{v}" for sec in e.overrides.values() for k, v in sec.items())
-    raw = (e.preset + ("-" + extra if extra else "")).lower()
+    base = Path(e.preset).stem if e.preset.endswith((".yaml", ".yml")) else e.preset
+    raw = (base + ("-" + extra if extra else "")).lower()
     return re.sub(r"[^a-z0-9.]+", "-", raw).strip("-")
 
 
@@ -111,7 +112,10 @@ def episodes_to_95(metrics: Path, window: int = 10) -> tuple[float, float]:
 
 def entry_config(e: Entry, args: argparse.Namespace) -> tuple[dict[str, Any], float]:
     """The entry's run config (preset plus overrides) and its budget after the cap."""
-    data, _origin = load_raw(e.preset)
+    if e.preset.endswith((".yaml", ".yml")):  # a config file, e.g. a generated line
+        data, _origin = load_raw(config=e.preset)
+    else:
+        data, _origin = load_raw(e.preset)
     for section, values in e.overrides.items():
         data[section] = {**(data.get(section) or {}), **values}
     episodes = int((data.get("training") or {}).get("episodes", 1200))

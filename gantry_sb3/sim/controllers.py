@@ -32,7 +32,10 @@ class FifoController:
       * It then drives to the source, loads, drives to the destination (the nearest free machine
         of the step if the reserved one was taken meanwhile), and unloads.
       * With no job it can carry out, it waits, unless a neighbour is blocked by it: then it
-        gives way, one station further away from that neighbour (inside its own area).
+        gives way, one station further away from that neighbour (inside its own area). It also
+        makes room when it stands between a neighbour and a job only that neighbour can carry
+        out (a finished workpiece whose next transfer lies outside its own area): without this,
+        two idle loaders on a line whose areas share machines can wait for each other forever.
     """
 
     def __init__(self) -> None:
@@ -96,7 +99,38 @@ class FifoController:
         return acts.load if pos == src else src
 
     def _idle(self, line: LineBackend, i: int, pos: int) -> int:
-        return self._give_way(line, i, pos)
+        way = self._give_way(line, i, pos)
+        return way if way != line.actions.wait else self._make_room(line, i, pos)
+
+    def _make_room(self, line: LineBackend, i: int, pos: int) -> int:
+        """A drive out of a neighbour's way to a job it cannot reach past loader i, else wait.
+
+        The job is a loadable station in the neighbour's area on loader i's side of it, that
+        loader i cannot serve itself (its next transfer is not in i's area) while the neighbour
+        has a free destination for it.
+        """
+        lo, hi = line.areas[i]
+        for j, side in ((i + 1, -1), (i - 1, +1)):
+            if not 0 <= j < line.n_loaders or line.gripper(j) >= 0:
+                continue
+            jlo, jhi = line.areas[j]
+            for s in range(jlo, jhi + 1):
+                if (side < 0 and s > pos) or (side > 0 and s < pos):
+                    continue  # the neighbour reaches s without passing loader i
+                if not self._loadable(line, s) or self._can_serve(line, i, s):
+                    continue
+                nxt = 0 if s == 0 else line.station_step[s] + 1
+                if self._free_destination(line, j, nxt, s) < 0:
+                    continue
+                away = min(s - 1, pos - 1) if side < 0 else max(s + 1, pos + 1)
+                if lo <= away <= hi:
+                    return away
+        return line.actions.wait
+
+    def _can_serve(self, line: LineBackend, i: int, s: int) -> bool:
+        """Whether loader i could carry the workpiece at station s on (source and a destination)."""
+        nxt = 0 if s == 0 else line.station_step[s] + 1
+        return self._free_destination(line, i, nxt, s) >= 0
 
     @staticmethod
     def _give_way(line: LineBackend, i: int, pos: int) -> int:
@@ -112,18 +146,26 @@ class FifoController:
             return line.ci_count > 0
         return line.machine[s] == FINISHED
 
+    @staticmethod
+    def _reach(line: LineBackend, i: int) -> tuple[int, int]:
+        """The stations of loader i's area between its neighbours (as far as they will go).
+
+        A station behind a neighbour would make the two loaders cross, which the track does
+        not allow: they would push against each other.
+        """
+        lo, hi = line.areas[i]
+        if i > 0:
+            lo = max(lo, line.occupied(i - 1)[1] + 1)
+        if i < line.n_loaders - 1:
+            hi = min(hi, line.occupied(i + 1)[0] - 1)
+        return lo, hi
+
     def _choose_job(self, line: LineBackend, i: int, pos: int) -> tuple[int, int]:
         """The oldest job loader i can carry out now, as (source, destination); else (-1, -1).
 
         Sources in track order, Conveyor_In first; of jobs ready at the same time the first one.
         """
-        lo, hi = line.areas[i]
-        # Only sources between the neighbours: a job behind a neighbour would make the two
-        # loaders cross, which the track does not allow (they would push against each other).
-        if i > 0:
-            lo = max(lo, line.occupied(i - 1)[1] + 1)
-        if i < line.n_loaders - 1:
-            hi = min(hi, line.occupied(i + 1)[0] - 1)
+        lo, hi = self._reach(line, i)
         others = [s for j, s in enumerate(self._src) if j != i]
         ready = line.ready_since
         best = best_dst = -1
@@ -170,10 +212,12 @@ class HeuristicController(FifoController):
     """
 
     def _idle(self, line: LineBackend, i: int, pos: int) -> int:
-        way = self._give_way(line, i, pos)
+        way = super()._idle(line, i, pos)
         if way != line.actions.wait:
             return way
-        lo, hi = line.areas[i]
+        # Wait only between the neighbours: driving into one to wait behind it can jam three
+        # loaders for good (the middle one can back off neither way).
+        lo, hi = self._reach(line, i)
         others = [s for j, s in enumerate(self._src) if j != i]
         best, best_t = -1, math.inf
         for s in range(max(lo, 1), min(hi, line.n_stations - 2) + 1):

@@ -1,0 +1,259 @@
+"""Learned control against the rules on a family of generated lines and every multi-agent preset.
+
+Issue 12's benchmark. Each entry (a generated line or a preset) trains at its default budget
+with 3 seeds (``gantry-sb3 train``), then validates best and final (``gantry-sb3 evaluate``,
+greedy with masks) next to FIFO, the heuristic and the bound, on the same validation seeds.
+The table reports, per entry, the mean over the seeds, the worst seed and the share of seeds
+whose validated best beats the better rule; the summary checks the issue's targets.
+
+    python benchmarks/bench_lines.py                       # everything: many hours on 2 cores
+    python benchmarks/bench_lines.py --only generated      # the generated lines only
+    python benchmarks/bench_lines.py --only g3-stoch-fail exp2-restricted --seeds 1
+    python benchmarks/bench_lines.py --agent warmup_rule=heuristic   # an ablation, own --out
+
+The generated lines are drawn by ``gantry_sb3.sim.generator`` from fixed seeds with pinned
+features (3- and 4-loader lines, stochastic ones, ones with failures, overlapping areas); they
+were chosen before any learning result was seen, and nothing is tuned to them. Results are
+cached per entry and seed like ``suite.py`` (same settings: reused), and the table is rewritten
+after every run, so a stopped benchmark keeps what it finished.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shlex
+import statistics
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import suite
+
+from gantry_sb3.config.files import load_preset, preset_names
+from gantry_sb3.sim.generator import describe, generate_line, line_file_mapping
+
+# name: (generator seed, pinned features). Seeds 9101.. were picked once, before training.
+GENERATED: dict[str, tuple[int, dict[str, Any]]] = {
+    "g2-det-disjoint": (9101, dict(loaders=2, stochastic=False, failures=False, overlap=False)),
+    "g2-stoch-overlap": (9102, dict(loaders=2, stochastic=True, failures=False, overlap=True)),
+    "g2-stoch-fail": (9103, dict(loaders=2, stochastic=True, failures=True)),
+    "g3-det-overlap": (9104, dict(loaders=3, stochastic=False, failures=False, overlap=True)),
+    "g3-stoch-fail": (9105, dict(loaders=3, stochastic=True, failures=True)),
+    "g3-stoch-overhead": (9106, dict(loaders=3, stochastic=True, drive_overhead=True)),
+    "g4-det-disjoint": (9107, dict(loaders=4, stochastic=False, overlap=False)),
+    "g4-stoch-fail": (9108, dict(loaders=4, stochastic=True, failures=True)),
+}
+
+
+def multi_agent_presets() -> list[str]:
+    """Presets with more than one loader that train one model per loader."""
+    out = []
+    for name in preset_names():
+        data = load_preset(name)
+        if (data.get("training") or {}).get("sarl"):
+            continue
+        if len((data.get("line") or {}).get("loaders", [None, None])) > 1:
+            out.append(name)
+    return out
+
+
+def write_generated(out: Path) -> dict[str, Path]:
+    """The generated lines as config files (line section only: the defaults train them)."""
+    folder = out / "lines"
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = {}
+    for name, (seed, pinned) in GENERATED.items():
+        config = generate_line(seed, **pinned)
+        text = yaml.safe_dump(
+            line_file_mapping(config, f"{name}: {describe(config)} (generator seed {seed})"),
+            sort_keys=False,
+        )
+        path = folder / f"{name}.yaml"
+        if not path.is_file() or path.read_text() != text:
+            path.write_text(text)
+        paths[name] = path
+    return paths
+
+
+def parse_overrides(items: list[str], section: str) -> dict[str, dict[str, Any]]:
+    """``key=value`` pairs (values parsed as YAML) as a config section override."""
+    values: dict[str, Any] = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"error: --{section} takes key=value, got {item!r}")
+        values[key] = yaml.safe_load(raw)
+    return {section: values} if values else {}
+
+
+def _mean(values: list[float]) -> float:
+    return sum(values) / len(values)
+
+
+def entry_summary(runs: list[dict[str, Any]]) -> dict[str, Any] | None:
+    done = [r for r in runs if "error" not in r]
+    if not done:
+        return None
+    best = [r["best"]["throughput_per_hour"]["mean"] for r in done]
+    final = [r["final"]["throughput_per_hour"]["mean"] for r in done]
+    b0 = done[0]["best"]
+    fifo = b0["fifo_throughput_per_hour"]["mean"]
+    heuristic = b0["heuristic_throughput_per_hour"]["mean"]
+    rule = max(fifo, heuristic)
+    return {
+        "seeds": len(done),
+        "best": _mean(best),
+        "worst": min(best),
+        "spread": statistics.pstdev(best) if len(best) > 1 else 0.0,
+        "final": _mean(final),
+        "worst_final": min(final),
+        "fifo": fifo,
+        "heuristic": heuristic,
+        "rule": rule,
+        "bound": b0["upper_bound_per_hour"],
+        "vs_rule": 100.0 * (_mean(best) / rule - 1.0) if rule > 0 else float("nan"),
+        "beat": sum(b > rule for b in best),
+        "final_of_best": min(f / b for f, b in zip(final, best, strict=True) if b > 0)
+        if any(b > 0 for b in best)
+        else float("nan"),
+        "wall": _mean([r["train_wall"] for r in done]),
+    }
+
+
+def table(
+    entries: list[suite.Entry], results: dict[tuple[int, int], dict[str, Any]], seeds: int
+) -> str:
+    head = (
+        "| line | what | seeds | learned best /h: mean (worst) | final /h: mean (worst) | FIFO /h "
+        "| heuristic /h | vs best rule | seeds beating it | final ÷ best (worst seed) | bound /h "
+        "| train wall /run |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n"
+    )
+    rows = []
+    summaries = {}
+    for k, e in enumerate(entries):
+        runs = [results[k, s] for s in range(seeds) if (k, s) in results]
+        sm = entry_summary(runs)
+        if sm is None:
+            failed = [r for r in runs if "error" in r]
+            why = f"failed: {failed[0]['error']}" if failed else "not run yet"
+            rows.append(f"| {e.label} | {e.study} | 0 | {why} | | | | | | | | |")
+            continue
+        summaries[e.label] = sm
+        rows.append(
+            f"| {e.label} | {e.study} | {sm['seeds']} | {sm['best']:.1f} ({sm['worst']:.1f}) "
+            f"| {sm['final']:.1f} ({sm['worst_final']:.1f}) | {sm['fifo']:.1f} | {sm['heuristic']:.1f} "
+            f"| {sm['vs_rule']:+.1f}% | {sm['beat']} of {sm['seeds']} | {sm['final_of_best']:.3f} "
+            f"| {sm['bound']:.1f} | {sm['wall']:.0f} s |"
+        )
+    return head + "\n".join(rows) + "\n\n" + targets(entries, summaries)
+
+
+def targets(entries: list[suite.Entry], sm: dict[str, dict[str, Any]]) -> str:
+    """Issue 12's targets, checked on what has finished (never on what has not)."""
+    if not sm:
+        return "No entry has finished yet.\n"
+    gen = [e.label for e in entries if e.kind == "generated" and e.label in sm]
+    below = [k for k, v in sm.items() if v["best"] < 0.995 * v["rule"]]
+    low_seed = [k for k, v in sm.items() if v["worst"] < 0.95 * v["fifo"]]
+    collapse = [k for k, v in sm.items() if v["final_of_best"] < 0.98]
+    lines = [
+        "- Mean validated best ≥ best rule − 0.5%: "
+        + ("met on all finished entries" if not below else f"missed on {', '.join(below)}"),
+        "- No seed below FIFO − 5%: "
+        + ("met" if not low_seed else f"missed on {', '.join(low_seed)}"),
+        "- Final ≥ 98% of best on every seed: "
+        + ("met" if not collapse else f"missed on {', '.join(collapse)}"),
+    ]
+    if gen:
+        avg = _mean([sm[g]["vs_rule"] for g in gen])
+        lines.append(
+            f"- Generated lines, mean gain over the best rule: {avg:+.1f}% over {len(gen)} "
+            f"line(s) (target +3%)"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--val-episodes", type=int, default=50)
+    p.add_argument("--val-hours", type=float, default=2.0)
+    p.add_argument("--budget", type=float, default=1.0, help="fraction of the default episodes")
+    p.add_argument("--jobs", type=int, default=2)
+    p.add_argument("--only", nargs="*", help="entry names, or 'generated' / 'presets'")
+    p.add_argument("--agent", nargs="*", default=[], help="agent overrides key=value (ablations)")
+    p.add_argument("--env", nargs="*", default=[], help="env overrides key=value (ablations)")
+    p.add_argument("--fresh", action="store_true")
+    p.add_argument("--out", default="runs/lines")
+    p.add_argument("--docs", default="docs/results-lines.md")
+    args = p.parse_args()
+    if args.seeds < 1 or args.jobs < 1 or args.val_episodes < 1 or args.budget <= 0:
+        p.error("--seeds, --jobs and --val-episodes at least 1, --budget > 0")
+    args.max_episodes = 0  # suite.entry_config: no cap
+    out = Path(args.out)
+    overrides = {**parse_overrides(args.agent, "agent"), **parse_overrides(args.env, "env")}
+    lines = write_generated(out)
+    entries = [
+        suite.Entry(name, str(path), "generated", overrides, study=describe_file(path))
+        for name, path in lines.items()
+    ] + [
+        suite.Entry(name, name, "preset", overrides, study="preset")
+        for name in multi_agent_presets()
+    ]
+    if args.only:
+        keep = set(args.only)
+        entries = [
+            e
+            for e in entries
+            if e.label in keep
+            or ("generated" in keep and e.kind == "generated")
+            or ("presets" in keep and e.kind == "preset")
+        ]
+        if not entries:
+            p.error(f"no entry named {sorted(keep)}")
+    jobs = [(k, s) for s in range(args.seeds) for k in range(len(entries))]  # seed 0 of all first
+    docs = Path(args.docs)
+    docs.parent.mkdir(parents=True, exist_ok=True)
+    started = time.perf_counter()
+    results: dict[tuple[int, int], dict[str, Any]] = {}
+    cmd = "python benchmarks/bench_lines.py " + shlex.join(sys.argv[1:])
+    with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+        futures = {pool.submit(suite.run_entry, entries[k], args, s): (k, s) for k, s in jobs}
+        for fut in as_completed(futures):
+            k, s = futures[fut]
+            r = results[k, s] = fut.result()
+            status = r.get("error") or f"best {r['best']['throughput_per_hour']['mean']:.1f}/h"
+            print(f"{entries[k].label} (seed {s}): {status}", flush=True)
+            load = os.getloadavg()[0]
+            text = (
+                "# Learned control against the rules: generated lines and presets\n\n"
+                f"Produced by `{cmd}` on {time.strftime('%Y-%m-%d')}: {len(results)} of {len(jobs)} "
+                f"runs done, {(time.perf_counter() - started) / 60:.1f} min wall with {args.jobs} "
+                f"jobs, {platform.machine()} ({os.cpu_count()} cores), 1-min load {load:.1f} at the "
+                f"last write. Overrides: {json.dumps(overrides) if overrides else 'none (defaults)'}. "
+                f"Validation: {args.val_episodes} greedy masked episodes of {args.val_hours:g} h "
+                "(seeds 10000...), the same seeds for FIFO and the heuristic; 'vs best rule' is the "
+                "mean validated best over the seeds against the better of FIFO and the heuristic.\n\n"
+                + table(entries, results, args.seeds)
+            )
+            docs.write_text(text)
+    print(text)
+
+
+def describe_file(path: Path) -> str:
+    text = yaml.safe_load(path.read_text()).get("description", "")
+    return text.split(": ", 1)[-1].split(" (generator", 1)[0]
+
+
+if __name__ == "__main__":
+    main()
