@@ -100,8 +100,9 @@ class LoaderDecision:
 class GlobalDecision:
     """The single agent's decision at a request of any loader of ``line`` (the study's reference).
 
-    The observation is the full line (:func:`~gantry_sb3.wrappers.observation.global_observation`)
-    plus the requesting loader's id, one-hot (zero when nobody requests: the episode end). The
+    The observation is the full line (:func:`~gantry_sb3.wrappers.observation.global_observation`,
+    with its times when ``env_config.observation`` is ``anticipating``) plus the requesting
+    loader's id, one-hot (zero when nobody requests: the episode end). The
     actions are the line's global ones; the mask holds the requesting loader's restrictions (its
     :class:`LoaderDecision`'s rules) and bars the stations outside its work area. With nobody
     requesting, only wait is allowed.
@@ -113,7 +114,7 @@ class GlobalDecision:
         n = line.n_loaders
         self.loaders = [LoaderDecision(line, i, cfg) for i in range(n)]
         self._to_global = [np.asarray(d.actions.to_global) for d in self.loaders]
-        self._state = global_observation(line)
+        self._state = global_observation(line, anticipating=cfg.observation == "anticipating")
         self._who = np.eye(n + 1, n, dtype=np.float32)  # last row: nobody
         self.size = self._state.size + n
         self.space = spaces.Box(0.0, 1.0, (self.size,), dtype=np.float32)

@@ -1,4 +1,4 @@
-"""Observations: flat float32 vectors of 0/1 features, built into preallocated buffers.
+"""Observations: flat float32 vectors of features in [0, 1], built into preallocated buffers.
 
 Local observation of loader i (the study's per-agent state), in this order:
   own position        one-hot over the stations of i's work area            ``pos=<station>``
@@ -18,20 +18,47 @@ Global observation (ablation; also the single-agent view's state): for every loa
 position, gripper, current action, drive target and blocked flag (as above, positions over its
 own work area), then Conveyor_In's availability and every machine's state.
 
-Names come from :meth:`describe`; feature names are unique. All features are 0 or 1, so the
-space is ``Box(0, 1, (size,), float32)``.
+Anticipating observation (``EnvConfig.observation: anticipating``): the local observation,
+then the times it cannot show (the single-agent view, with this option, adds every loader's
+remaining action time, the queue and every machine's remaining time to its global observation):
+  per neighbour (left, then right):
+    remaining action  (planned end of its action - now) / longest action     ``L<j>.remaining``
+    brings            1 if it holds a workpiece it can unload in i's area    ``L<j>.brings``
+  Conveyor_In         queue length / conveyor_in_capacity (in i's area)      ``Conveyor_In.queue``
+  per machine of i's work area, left to right:
+    remaining         (expected finish - now) / longest processing time      ``<machine>.remaining``
+                      while processing; 1 while failed (the repair time is random and not
+                      readable: "not soon"); 0 when empty or finished
+Scales come from the line: the longest processing time is the largest step time plus the
+processing spread; the longest action the largest of load, unload, wait timeout, idle time and
+drive overhead plus the track's travel span. Every value is clipped to [0, 1]. The remaining
+action time is the backend's :meth:`~gantry_sb3.sim.backend.LineBackend.action_end` (a wait:
+its timeout; a drive: arrival at full speed); an idle neighbour reads 0. "Brings" shows a
+hand-over before it happens: the next step of the neighbour's workpiece (or Conveyor_Out) has a
+station in both areas.
+
+Names come from :meth:`describe`; feature names are unique. Features lie in [0, 1] (the local
+and global ones are 0 or 1), so the space is ``Box(0, 1, (size,), float32)``.
 """
 
 from __future__ import annotations
 
+from typing import get_args
+
 import numpy as np
 from gymnasium import spaces
 
-from gantry_sb3.sim.backend import Kind, LineBackend
+from gantry_sb3.config.env import EnvConfig
+from gantry_sb3.sim.backend import Kind, LineBackend, MachineState
 
 DRIVE = Kind.DRIVE
 
 _KINDS = ("idle", "drive", "load", "unload", "wait")  # Kind + 1
+
+PROCESSING, FAILED = MachineState.PROCESSING, MachineState.FAILED
+
+#: Observation kinds by name: the values of ``EnvConfig.observation``, defined there.
+KINDS: tuple[str, ...] = get_args(EnvConfig.model_fields["observation"].annotation)
 
 
 class _Features:
@@ -114,6 +141,84 @@ class _LoaderBlock:
             buf[self.blocked_off] = 1.0
 
 
+class _TimingBlock:
+    """Remaining times and queue lengths (the anticipating features, see the module docstring).
+
+    ``stations``: whose Conveyor_In queue and machine times to show; ``loaders``: whose remaining
+    action time; ``area``: the observing loader's work area, for the "brings" flags of those
+    loaders (None: no flags, as in the global view, which shows every gripper).
+    """
+
+    def __init__(
+        self,
+        line: LineBackend,
+        stations: range,
+        loaders: list[int],
+        area: tuple[int, int] | None,
+        feats: _Features,
+    ) -> None:
+        cfg = line.layout.config
+        names = line.station_names
+        last = line.n_stations - 1
+        self.action_scale = 1.0 / max(
+            cfg.load_time,
+            cfg.unload_time,
+            cfg.wait_timeout,
+            cfg.idle_time,
+            cfg.drive_overhead + line.travel_time(0, last),
+        )
+        self.processing_scale = 1.0 / (max(cfg.step_processing_times) + cfg.processing_spread)
+        self.ci_scale = 1.0 / cfg.conveyor_in_capacity
+        # (loader, offset, offset of its brings flag, the flag by gripper value + 1)
+        self.loaders: list[tuple[int, int, int, list[bool]]] = []
+        for j in loaders:
+            off = feats.add([f"L{j + 1}.remaining"])
+            brings_off, brings = -1, []
+            if area is not None:
+                brings_off = feats.add([f"L{j + 1}.brings"])
+                brings = _unloads_into(line, line.areas[j], area)
+            self.loaders.append((j, off, brings_off, brings))
+        self.ci_off = -1
+        self.machines: list[tuple[int, int]] = []  # (station, offset)
+        for s in stations:
+            if s == 0:
+                self.ci_off = feats.add([f"{names[0]}.queue"])
+            elif s != last:
+                self.machines.append((s, feats.add([f"{names[s]}.remaining"])))
+
+    def fill(self, line: LineBackend, buf: np.ndarray) -> None:
+        now = line.time
+        for j, off, brings_off, brings in self.loaders:
+            buf[off] = min(max((line.action_end(j) - now) * self.action_scale, 0.0), 1.0)
+            if brings_off >= 0 and brings[line.gripper(j) + 1]:
+                buf[brings_off] = 1.0
+        if self.ci_off >= 0:
+            buf[self.ci_off] = min(line.ci_count * self.ci_scale, 1.0)
+        if self.machines:
+            machine = line.machine
+            finish = line.expected_finish
+            scale = self.processing_scale
+            for s, off in self.machines:
+                state = machine[s]
+                if state == PROCESSING:
+                    buf[off] = min(max((finish[s] - now) * scale, 0.0), 1.0)
+                elif state == FAILED:
+                    buf[off] = 1.0
+
+
+def _unloads_into(line: LineBackend, own: tuple[int, int], other: tuple[int, int]) -> list[bool]:
+    """By gripper value + 1 (empty, next step 1..K, finished): whether a loader of area ``own``
+    can unload such a workpiece at a station that also lies in area ``other``."""
+    lo, hi = max(own[0], other[0]), min(own[1], other[1])
+    both = range(lo, hi + 1)
+    last = line.n_stations - 1
+    flags = [False]  # empty gripper
+    for k in range(line.n_steps):
+        flags.append(any(line.station_step[s] == k for s in both))
+    flags.append(last in both)
+    return flags
+
+
 class Observation:
     """Builds one kind of observation of a line into a reused buffer."""
 
@@ -139,32 +244,41 @@ class Observation:
         return buf.copy()
 
 
-def local_observation(line: LineBackend, loader: int) -> Observation:
-    """Loader ``loader``'s local state (see the module docstring)."""
+def local_observation(line: LineBackend, loader: int, anticipating: bool = False) -> Observation:
+    """Loader ``loader``'s local state, with ``anticipating`` its times after it (see the
+    module docstring)."""
     feats = _Features()
     blocks: list = [_LoaderBlock(line, loader, feats, "", gripper=True, action=False)]
-    for j in (loader - 1, loader + 1):
-        if 0 <= j < line.n_loaders:
-            blocks.append(_LoaderBlock(line, j, feats, f"L{j + 1}.", gripper=False, action=True))
-    lo, hi = line.areas[loader]
+    neighbours = [j for j in (loader - 1, loader + 1) if 0 <= j < line.n_loaders]
+    for j in neighbours:
+        blocks.append(_LoaderBlock(line, j, feats, f"L{j + 1}.", gripper=False, action=True))
+    lo, hi = area = line.areas[loader]
     blocks.append(_StationBlock(line, range(lo, hi + 1), feats))
+    if anticipating:
+        blocks.append(_TimingBlock(line, range(lo, hi + 1), neighbours, area, feats))
     return Observation(line, blocks, feats)
 
 
-def global_observation(line: LineBackend) -> Observation:
-    """The full line state: every loader, every station."""
+def global_observation(line: LineBackend, anticipating: bool = False) -> Observation:
+    """The full line state: every loader, every station; with ``anticipating`` every loader's
+    remaining action time, Conveyor_In's queue and every machine's remaining time after it."""
     feats = _Features()
     blocks: list = []
     for j in range(line.n_loaders):
         blocks.append(_LoaderBlock(line, j, feats, f"L{j + 1}.", gripper=True, action=True))
-    blocks.append(_StationBlock(line, range(line.n_stations), feats))
+    stations = range(line.n_stations)
+    blocks.append(_StationBlock(line, stations, feats))
+    if anticipating:
+        blocks.append(_TimingBlock(line, stations, list(range(line.n_loaders)), None, feats))
     return Observation(line, blocks, feats)
 
 
 def make_observation(kind: str, line: LineBackend, loader: int) -> Observation:
-    """``local`` or ``global`` observation for the view of ``loader``."""
+    """The observation of kind ``kind`` (one of :data:`KINDS`) for the view of ``loader``."""
     if kind == "local":
         return local_observation(line, loader)
     if kind == "global":
         return global_observation(line)
-    raise ValueError(f"unknown observation {kind!r}; expected 'local' or 'global'")
+    if kind == "anticipating":
+        return local_observation(line, loader, anticipating=True)
+    raise ValueError(f"unknown observation {kind!r}; expected one of {', '.join(KINDS)}")

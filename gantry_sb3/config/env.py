@@ -67,14 +67,17 @@ class RewardConfig(BaseModel):
 class EnvConfig(BaseModel):
     """How a line is presented to the agents.
 
-    ``observation``: ``local`` is the study's per-agent state, ``global`` the full line (ablation).
+    ``observation``: ``local`` is the study's per-agent state (0/1 features), ``global`` the full
+    line (ablation), ``anticipating`` the local state plus remaining processing and action times
+    and Conveyor_In's queue length, scaled to [0, 1] (the single-agent view then adds them to its
+    global state); see :mod:`gantry_sb3.wrappers.observation`.
     ``penalty``: P(s) of a restricted action (see :mod:`gantry_sb3.wrappers.restrictions`).
     """
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     episode_minutes: PositiveFloat = 20.0
-    observation: Literal["local", "global"] = "local"
+    observation: Literal["local", "global", "anticipating"] = "local"
     penalty: NonNegativeFloat = 100.0
     rewards: RewardConfig = RewardConfig()
     restrictions: RestrictionConfig = RestrictionConfig()

@@ -260,6 +260,15 @@ class LineBackend(Protocol):
         """Stations loader i occupies or will pass until its current motion stops."""
         ...
 
+    def action_end(self, i: int) -> float:
+        """Planned end of loader i's current action if nothing intervenes (a wait: its timeout;
+        a drive: arrival at its target at full speed); ``time`` if it has none.
+
+        Read only by the ``anticipating`` observation. This default, for a backend that cannot
+        plan (it subclasses the protocol), says "ending now": the feature then reads 0.
+        """
+        return self.time
+
     def travel_time(self, a: int, b: int) -> float: ...
     def is_valid(self, i: int, action: int) -> bool:
         """Whether ``action`` would do what it says for loader i now (else it is a no-op)."""

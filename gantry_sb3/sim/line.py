@@ -428,6 +428,33 @@ class Line:
         """Stations loader i occupies or will pass until its current motion stops."""
         return self._occupied(self._loaders[i], self.time)
 
+    def action_end(self, i: int) -> float:
+        """Planned end of loader i's current action if nothing intervenes; ``time`` if it has
+        none (it is requesting, or its action is complete and its request not yet served).
+
+        Load, unload and no-ops end when scheduled; a wait at its timeout (a change may end it
+        sooner); a drive when it reaches its target at full speed from where it is, a blocked
+        one after the drive overhead from now (its neighbour may hold it longer).
+        """
+        ld = self._loaders[i]
+        now = self.time
+        if ld.pending or ld.kind == IDLE:
+            return now
+        cfg = self.config
+        kind = ld.kind
+        if kind == WAIT:
+            return ld.t_start + cfg.wait_timeout
+        if kind != DRIVE:
+            return ld.t_start + (cfg.load_time if kind == LOAD else cfg.unload_time)
+        if not ld.valid:  # the same duration apply() scheduled for the no-op
+            drive = cfg.drive_overhead + self.travel_time(ld.pos, ld.action)
+            return ld.t_start + max(drive, cfg.idle_time)
+        if ld.moving:
+            return ld.t_dep + self.travel_time(ld.pos, ld.target)
+        if ld.blocked:
+            return now + cfg.drive_overhead + self.travel_time(ld.pos, ld.target)
+        return ld.t_start + cfg.idle_time  # deadlock rule: it could not move at all
+
     def travel_time(self, a: int, b: int) -> float:
         """Driving time between stations a and b, without the drive overhead."""
         position = self._position
