@@ -13,6 +13,7 @@ import typer
 
 from gantry_sb3.cli.bound import bound_command
 from gantry_sb3.cli.evaluate import evaluate_command
+from gantry_sb3.cli.export import export_command
 from gantry_sb3.cli.generate import generate_command
 from gantry_sb3.cli.plot import plot_command
 from gantry_sb3.cli.presets import presets_command
@@ -32,6 +33,7 @@ app.command("bound")(bound_command)
 app.command("generate")(generate_command)
 app.command("train")(train_command)
 app.command("evaluate")(evaluate_command)
+app.command("export")(export_command)
 app.command("plot", help="Write PNG figures of runs: training curve, deliveries, actions.")(
     plot_command
 )
