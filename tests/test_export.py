@@ -58,6 +58,7 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
         "maskable-ppo": train_tiny(base / "ppo", agent={"algo": "maskable-ppo"}),
         "sb3-dqn": train_tiny(base / "sb3dqn", agent={"algo": "sb3-dqn"}),
         "sarl": train_tiny(base / "sarl", training={"sarl": True}),
+        "anticipating": train_tiny(base / "anticipating", env={"observation": "anticipating"}),
     }
 
 
@@ -78,7 +79,7 @@ def session(ort: Any, path: Path) -> Any:
     return ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
 
 
-@pytest.mark.parametrize("algo", ["dqn", "maskable-ppo", "sb3-dqn"])
+@pytest.mark.parametrize("algo", ["dqn", "maskable-ppo", "sb3-dqn", "anticipating"])
 def test_onnx_models_decide_as_the_torch_models(
     runs: dict[str, Path], tmp_path: Path, algo: str
 ) -> None:
@@ -88,7 +89,8 @@ def test_onnx_models_decide_as_the_torch_models(
     assert code == 0, err
     assert "same action on 100.0%" in stdout
     manifest = json.loads((out / "export.json").read_text())
-    assert manifest["format"] == "gantry-sb3 onnx export" and manifest["algo"] == algo
+    assert manifest["format"] == "gantry-sb3 onnx export"
+    assert manifest["algo"] == ("dqn" if algo == "anticipating" else algo)
     assert sorted(p.name for p in out.iterdir()) == ["agent_0.onnx", "agent_1.onnx", "export.json"]
     scores = "logits" if algo == "maskable-ppo" else "q_values"
     assert [o["name"] for o in manifest["outputs"]] == [
@@ -110,6 +112,9 @@ def test_onnx_models_decide_as_the_torch_models(
         assert [a["global_id"] for a in entry["actions"]] == decision.actions.to_global
         assert entry["verification"]["agreement"] == 1.0
         assert entry["verification"]["simulated_states"] == int(STATES)
+        if algo == "anticipating":
+            assert "Conveyor_In.queue" in entry["observation_features"] or i == 1
+            assert any(f.endswith(".remaining") for f in entry["observation_features"])
     compared = 0
     for _ in range(400):
         loader = line.next_request(3600.0)

@@ -1,4 +1,4 @@
-"""``gantry-sb3 export``: a run's models as ONNX files, checked against torch before they are kept."""
+"""``gantry-sb3 export``: a run's models as ONNX files, checked against torch before being kept."""
 
 from __future__ import annotations
 

@@ -17,7 +17,7 @@ restrictions always allow wait, so a correct mask never has such a row).
 
 The export is checked before it is kept: the ONNX models run in onnxruntime on states collected
 from simulated episodes of the run's own line (the models play, with some random masked actions
-for variety), with the masks of those states, and on random 0/1 observations with random masks;
+for variety), with the masks of those states, and on random observations with random masks;
 their scores must match the torch network's and their action the model's own
 ``predict(..., action_masks=..., deterministic=True)``. On any disagreement nothing is written.
 The files are built in a temporary directory beside the target and renamed into place, so the
@@ -73,13 +73,16 @@ EXPLORE = 0.3
 
 # How to read the feature names (gantry_sb3/wrappers/observation.py has the full description).
 OBSERVATION_LEGEND = (
-    "Every feature is 0 or 1. pos=S: the loader stands at station S (or departed from it); "
+    "Features lie in [0, 1]. pos=S: the loader stands at station S (or departed from it); "
     "grip=empty|stepK|finished: its gripper holds nothing, a workpiece whose next work step is "
     "K, or a finished one; blocked: it is blocked by a neighbour; L<j>.pos/do/target/blocked: "
     "neighbour loader j's position, current action (idle, drive, load, unload, wait), drive "
     "target and blocked flag; Conveyor_In.available: a workpiece is queued; <machine>.empty|"
-    "processing|finished|failed: the machine's state; request=L<j> (single agent): loader j "
-    "asks for the decision."
+    "processing|finished|failed: the machine's state (these are all 0 or 1); with the "
+    "anticipating observation also L<j>.remaining (remaining action time / longest action), "
+    "L<j>.brings, Conveyor_In.queue (queue / capacity) and <machine>.remaining (remaining "
+    "processing time / longest processing time, 1 while failed); request=L<j> (single agent): "
+    "loader j asks for the decision."
 )
 
 
@@ -266,8 +269,10 @@ def simulated_states(
 def random_states(
     n_features: int, n_actions: int, n: int, rng: np.random.Generator
 ) -> tuple[np.ndarray, np.ndarray]:
-    """``n`` random 0/1 observations with random masks (at least one action allowed)."""
+    """``n`` random observations, half of 0/1 features and half uniform in [0, 1] (as the
+    anticipating features), with random masks (at least one action allowed)."""
     obs = (rng.random((n, n_features)) < 0.3).astype(np.float32)
+    obs[n // 2 :] = rng.random((n - n // 2, n_features), dtype=np.float32)
     masks = rng.random((n, n_actions)) < 0.6
     masks[np.arange(n), rng.integers(n_actions, size=n)] = True
     return obs, masks
@@ -524,15 +529,16 @@ def _manifest(
         "opset": OPSET,
         "stations": cfg.line.station_names,
         "line": cfg.line.model_dump(mode="json"),
-        "observation_kind": "global" if cfg.training.sarl else cfg.env.observation,
+        "observation_kind": cfg.env.observation,
         "observation_legend": OBSERVATION_LEGEND,
         "inputs": [
             {
                 "name": "observation",
                 "dtype": "float32",
                 "shape": ["batch", "n_features"],
-                "meaning": "the agent's observation at its loader's request: 0/1 features, "
-                "in the order of the agent's observation_features",
+                "meaning": "the agent's observation at its loader's request: features in "
+                "[0, 1] (see observation_legend), in the order of the agent's "
+                "observation_features",
             },
             {
                 "name": "action_mask",
@@ -587,7 +593,7 @@ def _manifest(
             for a in agents
         ],
         "verification": "each model ran in onnxruntime on states from simulated episodes of "
-        "the run's line and on random 0/1 states, with their masks; its scores matched the torch "
+        "the run's line and on random states, with their masks; its scores matched the torch "
         f"network's within {TOLERANCE:g} (relative) and its action the model's own greedy "
         "masked predict() wherever the best two scores were not within that tolerance",
         "tolerance": TOLERANCE,
