@@ -43,6 +43,7 @@ import heapq
 import math
 from collections import deque
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -60,6 +61,9 @@ from gantry_sb3.sim.backend import (
     index_of,
 )
 from gantry_sb3.sim.episode import run_episode
+
+if TYPE_CHECKING:
+    from gantry_sb3.sim.trace import LineTracer
 
 # Module-level aliases of the enum members: a global lookup is cheaper than an enum attribute.
 EMPTY, PROCESSING, FINISHED, FAILED = MachineState
@@ -182,6 +186,8 @@ class Line:
             self.config.step_processing_times[k] if k >= 0 else 0.0 for k in self.station_step
         ]
         self._seed = seed
+        # An observer of the episode's events (gantry_sb3.sim.trace); None costs one test per hook.
+        self.trace: LineTracer | None = None
         self.reset(seed)
 
     # ------------------------------------------------------------------ episode
@@ -263,6 +269,7 @@ class Line:
                 bits.state = value.bit_generator.state  # 4x cheaper than deepcopy
                 value = np.random.Generator(bits)
             state[name] = value
+        new.trace = None  # a look-ahead fork is not the episode: its events stay out of the trace
         if seed is not None:
             new._seed_streams(seed)
         return new
@@ -334,6 +341,8 @@ class Line:
         now = self.time
         cfg = self.config
         valid = self.is_valid(i, action)
+        if self.trace is not None:
+            self.trace.start(now, i, action, ld.pos, valid)
         ld.action = action
         ld.t_start = now
         ld.valid = valid
@@ -510,11 +519,15 @@ class Line:
         if self._machine_token[s] == token:
             self.machine[s] = FINISHED
             self.ready_since[s] = self.time
+            if self.trace is not None:
+                self.trace.machine(self.time, s, FINISHED)
             self._passive(s)
 
     def _on_failure(self, s: int, token: int) -> None:
         if self._machine_token[s] == token:
             self.machine[s] = FAILED
+            if self.trace is not None:
+                self.trace.machine(self.time, s, FAILED)
             f = self.config.failures
             repair = self._rng_fail.gamma(f.erlang_k, f.mttr / f.erlang_k)
             self._machine_token[s] += 1
@@ -527,6 +540,8 @@ class Line:
             self.machine[s] = EMPTY
             self._machine_wp[s] = -1
             self.destroyed += 1
+            if self.trace is not None:
+                self.trace.machine(self.time, s, EMPTY)
             self._ttf[s] = self._rng_fail.exponential(self.config.failures.mtbf)
             self._passive(s)
 
@@ -538,6 +553,8 @@ class Line:
         self._next_wp += 1
         self.arrived += 1
         self.ci_count += 1
+        if self.trace is not None:
+            self.trace.arrival(self.time, self._next_wp - 1)
         if self.ci_count == 1:
             self.ready_since[0] = self.time
             self._passive(0)
@@ -592,6 +609,8 @@ class Line:
             ld.stop = ld.pos
         ld.pending = True
         self._n_pending += 1
+        if self.trace is not None:
+            self.trace.end(now, ld.index, kind, ld.rtype, ld.pos, ld.grip_wp)
 
     def _start_processing(self, s: int) -> None:
         cfg = self.config
@@ -691,6 +710,8 @@ class Line:
         ld.t_dep = t + overhead
         position = self._position
         arrival = ld.t_dep + abs(position[stop] - position[ld.pos])
+        if self.trace is not None:
+            self.trace.move(t, ld.index, ld.pos, stop, ld.t_dep, arrival)
         self._push(arrival, Line._on_stop, ld.index, ld.token)
 
     def _arrive_at_stop(self, ld: _Loader) -> None:
@@ -708,6 +729,8 @@ class Line:
             ld.t_dep = now
             position = self._position
             arrival = now + abs(position[stop] - position[ld.pos])
+            if self.trace is not None:
+                self.trace.move(now, ld.index, ld.pos, stop, now, arrival)
             self._push(arrival, Line._on_stop, ld.index, ld.token)
             # It leaves its stop station at once: a neighbour blocked by it may follow now.
             if self._n_blocked:
@@ -732,6 +755,8 @@ class Line:
         ld.blocked = True
         ld.blocked_by = j
         ld.blocked_since = t
+        if self.trace is not None:
+            self.trace.block(t, ld.index, ld.pos, j)
         self._n_blocked += 1
         self._schedule_release(ld, other)
         self._loader_changed(ld.index)
@@ -760,3 +785,5 @@ class Line:
         ld.blocked_total += t - ld.blocked_since
         ld.blocked_by = -1
         self._n_blocked -= 1
+        if self.trace is not None:
+            self.trace.unblock(t, ld.index)
