@@ -17,6 +17,7 @@ from gantry_sb3.cli.export import export_command
 from gantry_sb3.cli.generate import generate_command
 from gantry_sb3.cli.plot import plot_command
 from gantry_sb3.cli.presets import presets_command
+from gantry_sb3.cli.replay import replay_command
 from gantry_sb3.cli.simulate import simulate_command
 from gantry_sb3.cli.sweep import sweep_command
 from gantry_sb3.cli.train import train_command
@@ -34,9 +35,12 @@ app.command("generate")(generate_command)
 app.command("train")(train_command)
 app.command("evaluate")(evaluate_command)
 app.command("export")(export_command)
-app.command("plot", help="Write PNG figures of runs: training curve, deliveries, actions.")(
-    plot_command
-)
+app.command(
+    "plot",
+    help="Write PNG figures of runs (training curve, deliveries, actions) or, with --gantt, "
+    "a Gantt chart of event traces.",
+)(plot_command)
+app.command("replay")(replay_command)
 app.command("sweep", help="Grid over seeds and config keys on Ray Tune; aggregated table.")(
     sweep_command
 )

@@ -16,13 +16,16 @@ from gantry_sb3.cli.options import (
     Which,
     check_hours,
     check_seed,
+    check_trace_path,
     fail,
     of_bound,
     of_bound_text,
+    write_trace,
 )
 from gantry_sb3.config.files import ConfigError
 
 if TYPE_CHECKING:
+    from gantry_sb3.config.run import RunConfig
     from gantry_sb3.learning.rundir import RunDirectory
 
 
@@ -48,6 +51,13 @@ def evaluate_command(
         ),
     ] = False,
     json_out: JsonOpt = False,
+    trace: Annotated[
+        Path | None,
+        typer.Option(
+            help="write the event trace (JSON Lines, docs/trace.md) of the models' first episode "
+            "(seed --seed) to this file"
+        ),
+    ] = None,
 ) -> None:
     """Validate saved models greedily (masks applied) against FIFO, heuristic, random and the bound."""
     from gantry_sb3.config.files import DEFAULT_PRESET
@@ -65,6 +75,8 @@ def evaluate_command(
 
     check_hours(hours)
     check_seed(seed)
+    if trace is not None:
+        check_trace_path(trace)
     try:
         if run_dir is None and not agent:
             fail("give a run directory or --agent zips (one per loader)")
@@ -102,6 +114,8 @@ def evaluate_command(
         fail(str(exc))
     kw = {"episodes": episodes, "hours": hours, "seed": seed}
     learned = evaluate_agents(models, cfg.line, cfg.env, sarl, **kw)
+    if trace is not None:
+        _trace_models(trace, models, paths, cfg, sarl, hours, seed, line_source)
     fifo = run_episodes(cfg.line, FifoController(), **kw)
     heuristic = run_episodes(cfg.line, HeuristicController(), **kw)
     random = run_episodes(cfg.line, MaskedRandom(cfg.env, seed), **kw)
@@ -135,7 +149,10 @@ def evaluate_command(
         out["percent_of_bound"]["rollout"] = of_bound(bound, planner.throughput_per_hour.mean)
     saved = _save_evaluation(run, model.value, out) if run is not None else None
     if json_out:
-        typer.echo(json.dumps({**out, "saved_to": saved[0] if saved else None}))
+        trace_path = str(trace) if trace is not None else None
+        typer.echo(
+            json.dumps({**out, "saved_to": saved[0] if saved else None, "trace": trace_path})
+        )
         return
     typer.echo(
         f"{len(models)} model(s), {episodes} episode(s) of {hours:g} h, seeds {seed}..{seed + episodes - 1}"
@@ -168,6 +185,8 @@ def evaluate_command(
         )
     typer.echo(f"random     {random.throughput_per_hour} (masked)")
     typer.echo(f"bound      {bound.per_hour:.1f} ({bound.binding})")
+    if trace is not None:
+        typer.echo(f"trace of the models' episode of seed {seed}: {trace}")
     if saved is not None:
         typer.echo(saved[1])
 
@@ -197,3 +216,31 @@ def _save_evaluation(run: RunDirectory, model: str, out: dict[str, Any]) -> tupl
         )
     atomic_write_text(path, json.dumps(out, indent=2))
     return str(path), f"saved {path}"
+
+
+def _trace_models(
+    trace: Path,
+    models: list[Any],
+    paths: list[Path],
+    cfg: RunConfig,
+    sarl: bool,
+    hours: float,
+    seed: int,
+    source: str,
+) -> None:
+    """The models' first evaluation episode once more (greedy play repeats it), traced."""
+    from gantry_sb3.learning.players import GlobalModelController, ModelCoPlayer, PerLoader
+    from gantry_sb3.sim import make_line
+    from gantry_sb3.sim.trace import record_episode
+
+    if sarl:
+        controller: Any = GlobalModelController(models[0], cfg.env)
+    else:
+        controller = PerLoader(
+            [ModelCoPlayer(m, i, cfg.env, deterministic=True) for i, m in enumerate(models)]
+        )
+    line = make_line(cfg.line, seed)
+    write_trace(
+        trace, record_episode, line, controller, hours * 3600.0, trace, seed,
+        policy="learned", source=source, models=[str(p) for p in paths], hours=hours,
+    )  # fmt: skip

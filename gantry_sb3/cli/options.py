@@ -7,10 +7,10 @@ Every command module imports this one and nothing imports the command modules bu
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from enum import Enum
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any, NoReturn, get_args
+from typing import TYPE_CHECKING, Annotated, Any, NoReturn, TypeVar, get_args
 
 import typer
 
@@ -19,6 +19,8 @@ from gantry_sb3.config.run import SavedModel
 
 if TYPE_CHECKING:
     from gantry_sb3.config.line import LineConfig
+
+T = TypeVar("T")
 
 
 def fail(message: str, code: int = 2) -> NoReturn:
@@ -78,3 +80,27 @@ def of_bound_text(bound: Any, throughput_per_hour: float) -> str:
     if pct is None:
         return "(no part can be finished in so short an episode: the bound is 0)"
     return f"({pct:.1f}% of the bound {bound.per_hour:.1f})"
+
+
+def line_source(preset: str | None, config: Path | None) -> str:
+    """How a command names its line: the config file, else the preset (the default one too)."""
+    from gantry_sb3.config.files import DEFAULT_PRESET
+
+    return str(config) if config is not None else (preset or DEFAULT_PRESET)
+
+
+def check_trace_path(path: Path) -> None:
+    """--trace FILE must be writable as a file, checked before any episode runs."""
+    if path.is_dir():
+        fail(f"--trace {path} is a directory: name the trace file")
+    if not path.parent.is_dir():
+        fail(f"--trace {path}: no directory {path.parent}")
+
+
+def write_trace(path: Path, record: Callable[..., T], *args: Any, **kwargs: Any) -> T:
+    """``record(*args, **kwargs)``, an episode writing its trace to ``path``; a failed write
+    is one line."""
+    try:
+        return record(*args, **kwargs)
+    except OSError as exc:
+        fail(f"cannot write trace {path}: {exc.strerror or exc}")

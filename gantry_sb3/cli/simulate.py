@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable
+from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
 import typer
@@ -14,11 +15,14 @@ from gantry_sb3.cli.options import (
     PresetOpt,
     check_hours,
     check_seed,
+    check_trace_path,
     choice_enum,
     fail,
     line_config,
+    line_source,
     of_bound,
     of_bound_text,
+    write_trace,
 )
 
 if TYPE_CHECKING:
@@ -77,6 +81,12 @@ def simulate_command(
         int, typer.Option(min=1, help="rollout: sampled futures per action on a stochastic line")
     ] = DEFAULT_SAMPLES,
     json_out: JsonOpt = False,
+    trace: Annotated[
+        Path | None,
+        typer.Option(
+            help="write the first episode's event trace (JSON Lines, docs/trace.md) to this file"
+        ),
+    ] = None,
 ) -> None:
     """Run a hand-written controller or the look-ahead planner on a line and report throughput."""
     from gantry_sb3.sim import make_line, run_episode
@@ -87,12 +97,24 @@ def simulate_command(
     check_seed(seed)
     if not 0 <= horizon < float("inf"):
         fail(f"--horizon must be a finite number of seconds >= 0, got {horizon}")
+    if trace is not None:
+        check_trace_path(trace)
     cfg = line_config(preset, config)
     line = make_line(cfg, seed=seed)
     results = []
     for ep in range(episodes):
-        line.reset(seed + ep)
         controller = CONTROLLERS[policy.value](seed + ep, horizon, samples)
+        if ep == 0 and trace is not None:
+            from gantry_sb3.sim.trace import record_episode
+
+            results.append(
+                write_trace(
+                    trace, record_episode, line, controller, hours * 3600.0, trace, seed,
+                    policy=policy.value, source=line_source(preset, config), hours=hours,
+                )
+            )  # fmt: skip
+            continue
+        line.reset(seed + ep)
         results.append(run_episode(line, controller, until=hours * 3600.0))
     tput = summarize([r.throughput_per_hour for r in results])
     finished = summarize([float(r.finished) for r in results])
@@ -118,6 +140,7 @@ def simulate_command(
             ],
             "bound_per_hour": bound.per_hour,
             "percent_of_bound": of_bound(bound, tput.mean),
+            "trace": str(trace) if trace is not None else None,
         }
         if policy.value == "rollout":
             out.update(horizon=horizon, samples=samples)
@@ -130,3 +153,5 @@ def simulate_command(
     typer.echo(f"finished parts {finished}")
     for i, a in enumerate(per_loader):
         typer.echo(f"loader {i + 1}: {a:.0f} actions/h")
+    if trace is not None:
+        typer.echo(f"trace of the episode of seed {seed}: {trace}")
