@@ -7,8 +7,8 @@ loader needs a decision, the model sends the line's STATE to ``POST /v1/query_ag
 out the answer; what it cannot carry out runs as a timed no-op, reported as ``invalid`` at the
 next query. An episode is ``/v1/sim_start``, the queries, ``/v1/sim_end`` at the horizon.
 
-    gantry-sb3 train -p exp2-restricted --listen 127.0.0.1:8765     # terminal 1
-    python examples/simpy_line.py --episodes 1200 --hours 0.333     # terminal 2
+    gantry-sb3 train -p exp2-restricted --listen 127.0.0.1:8765 --episodes 20    # terminal 1
+    python examples/simpy_line.py --episodes 20                                  # terminal 2
 
 The line (``EXP2_LINE``, the preset exp2-restricted, or ``--config FILE``'s ``line`` section) is
 sent to the server as is; missing keys take the study's values (``DEFAULTS``) on both sides.
@@ -316,19 +316,19 @@ class AgentClient:
             response = self.http.post(route, json=body)
         except httpx.HTTPError as exc:
             raise ProtocolError(f"{route}: {exc}") from exc
-        if response.status_code >= 400:  # FastAPI-style {"detail": reason}, else the text
+        if response.status_code >= 400:  # the reason: {"error": ...}, else the body's text
             reason = response.text
             if response.headers.get("content-type", "").startswith("application/json"):
-                reason = response.json().get("detail", reason)
+                reason = response.json().get("error", reason)
             raise ProtocolError(f"{route}: {response.status_code} {' '.join(str(reason).split())}")
         return response.json()
 
-    def start(self, line: dict, seed: int, layout: Layout) -> str:
+    def start(self, line: dict, seed: int, layout: Layout) -> dict:
         answer = self.post("/v1/sim_start", {"line": line, "seed": seed})
         if answer.get("stations") != layout.names:
             raise ProtocolError(f"the server's stations {answer.get('stations')} are not ours")
         self.n_actions = layout.n + 3
-        return str(answer["episode"])
+        return answer  # episode, stations, actions (and, from gantry-sb3, episode_seconds)
 
     def query(self, episode: str, loader: int, time: float, outcome: str, step, state) -> int:
         body = {"episode": episode, "loader": loader, "time": time, "last_outcome": outcome,
@@ -340,9 +340,9 @@ class AgentClient:
             )
         return action
 
-    def end(self, episode: str, time: float, finished: int) -> float:
-        answer = self.post("/v1/sim_end", {"episode": episode, "time": time, "finished": finished})
-        return float(answer["throughput_per_hour"])
+    def end(self, episode: str, time: float, sim: SimPyLine) -> dict:
+        body = {"episode": episode, "time": time, "finished": sim.finished}
+        return self.post("/v1/sim_end", {**body, "destroyed": sim.scrapped})  # destroyed: added
 
 
 def run_episodes(args: argparse.Namespace, transport=None) -> list[float]:
@@ -357,17 +357,20 @@ def run_episodes(args: argparse.Namespace, transport=None) -> list[float]:
             raise ValueError(f"{args.config} has no line section")
     layout = Layout(line)
     agent = AgentClient(args.url, args.token, transport)
-    seconds = args.hours * 3600.0
     results = []
     with agent.http:
         for k in range(args.episodes):
-            episode = agent.start(line, args.seed + k, layout)
-            sim = SimPyLine(layout, agent, episode, args.seed + k).run(seconds)
-            per_hour = agent.end(episode, seconds, sim.finished)
-            results.append(per_hour)
-            print(f"episode {k + 1}/{args.episodes}: {sim.finished} parts in {args.hours:g} h "
-                  f"({per_hour:.1f}/h), {sim.decisions} decisions, invalid {sim.invalid}, "
+            started = agent.start(line, args.seed + k, layout)
+            # The episode's length: --hours, else what the server expects, else 20 minutes
+            seconds = args.hours * 3600.0 if args.hours else started.get("episode_seconds") or 1200
+            sim = SimPyLine(layout, agent, started["episode"], args.seed + k).run(seconds)
+            ended = agent.end(started["episode"], seconds, sim)
+            results.append(float(ended["throughput_per_hour"]))
+            print(f"episode {k + 1}/{args.episodes}: {sim.finished} parts in {seconds / 3600:g} h "
+                  f"({results[-1]:.1f}/h), {sim.decisions} decisions, invalid {sim.invalid}, "
                   f"scrapped {sim.scrapped}", flush=True)  # fmt: skip
+            if ended.get("next_episode") is False:  # the server's budget is spent
+                break
     return results
 
 
@@ -376,20 +379,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--url", default="http://127.0.0.1:8765", help="the agent server")
     parser.add_argument("--token", default=None, help="bearer token, if the server asks for one")
     parser.add_argument("--episodes", type=int, default=1)
-    parser.add_argument("--hours", type=float, default=20 / 60, help="simulated hours per episode")
+    parser.add_argument("--hours", type=float, help="hours per episode (default: the server's)")
     parser.add_argument("--seed", type=int, default=0, help="episode k uses seed + k")
     parser.add_argument("--config", help="a YAML file whose line section replaces EXP2_LINE")
     args = parser.parse_args(argv)
-    if args.episodes < 1 or not args.hours > 0:
+    if args.episodes < 1 or (args.hours is not None and not args.hours > 0):
         print("error: --episodes must be at least 1 and --hours positive", file=sys.stderr)
         return 2
     try:
         run_episodes(args)
-    except KeyError as exc:
-        print(f"error: the server's answer lacks the field {exc}", file=sys.stderr)
-        return 2
-    except (ProtocolError, OSError, ValueError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    except (ProtocolError, OSError, ValueError, KeyError) as exc:
+        what = f"the server's answer lacks {exc}" if isinstance(exc, KeyError) else exc
+        print(f"error: {what}", file=sys.stderr)
         return 2
     return 0
 

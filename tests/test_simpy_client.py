@@ -94,8 +94,9 @@ def check_state(state: Any, line: Line) -> None:
 class FakeServer:
     """The contract's three routes, checking every request; ``policy`` answers the queries."""
 
-    def __init__(self, policy: Policy) -> None:
+    def __init__(self, policy: Policy, budget: int | None = None) -> None:
         self.policy = policy
+        self.budget = budget  # episodes the server takes (None: any number)
         self.line: Line | None = None
         self.episodes: dict[str, dict[str, Any]] = {}
         self.queries = 0
@@ -124,7 +125,8 @@ class FakeServer:
             [*(f"drive {names[s]}" for s in range(lo, hi + 1)), "load", "unload", "wait"]
             for lo, hi in line.areas
         ]
-        return {"episode": episode, "stations": names, "actions": actions}
+        # episode_seconds: one of gantry-sb3's added fields, which a client may ignore
+        return {"episode": episode, "stations": names, "actions": actions, "episode_seconds": 900}
 
     def query_agent(self, body: dict[str, Any]) -> dict[str, Any]:
         keys = {"episode", "loader", "time", "last_outcome", "last_step", "state"}
@@ -193,16 +195,23 @@ class FakeServer:
             expect(outcome in ("none", "wait_blocking"), f"a wait gives {outcome}")
 
     def sim_end(self, body: dict[str, Any]) -> dict[str, Any]:
-        expect(set(body) == {"episode", "time", "finished"}, f"sim_end keys {sorted(body)}")
+        added = {"final_outcomes", "destroyed", "blocked_seconds"}
+        expect(
+            {"episode", "time", "finished"} <= set(body) <= {"episode", "time", "finished", *added},
+            f"sim_end keys {sorted(body)}",
+        )
+        expect(type(body.get("destroyed", 0)) is int, "destroyed")
         ep = self.episodes[body["episode"]]
         assert self.line is not None
         # Parts delivered at the very end are reported by no further query
         delivered = ep["delivered"]
         expect(delivered <= body["finished"] <= delivered + len(self.line.areas), "finished")
         ep["open"] = False
+        ep["time"] = body["time"]
         return {
             "episode": body["episode"],
             "throughput_per_hour": body["finished"] * 3600.0 / body["time"],
+            "next_episode": self.budget is None or len(self.episodes) < self.budget,
         }
 
 
@@ -356,7 +365,7 @@ def test_server_refusals_and_bad_answers_are_one_line_errors(
 ) -> None:
     def refuse(request: Any) -> Any:
         if request.url.path == "/v1/sim_start":
-            return httpx.Response(422, json={"detail": "line.steps: must be\npositive"})
+            return httpx.Response(422, json={"error": "line.steps: must be\npositive"})
         raise AssertionError("no query after a refused start")
 
     def out_of_range(request: Any) -> Any:
@@ -400,3 +409,13 @@ def test_the_client_does_not_import_gantry_sb3() -> None:
     assert "gantry_sb3" not in source.replace("gantry-sb3", "")
     lines = len(source.splitlines())
     assert lines <= 400, f"the example should stay short enough to read ({lines} lines)"
+
+
+def test_the_server_sets_the_episode_length_and_the_budget() -> None:
+    server = FakeServer(random_policy(2), budget=2)
+    args = argparse.Namespace(
+        url="http://agent", token=None, episodes=5, hours=None, seed=0, config=None
+    )
+    results = client.run_episodes(args, server.transport)
+    assert len(results) == 2 == len(server.episodes)  # it stops when the server says so
+    assert [ep["time"] for ep in server.episodes.values()] == [900, 900]
