@@ -201,6 +201,17 @@ def test_a_mismatch_is_refused_and_nothing_is_written(
     assert not (tmp_path / "deeper").exists()  # not even the parent it would have made
 
 
+def test_an_export_failure_is_one_line(
+    runs: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    needs_onnx()
+    monkeypatch.setattr(export_module, "onnx_bytes", lambda *args: b"not an onnx model")
+    out = tmp_path / "onnx"
+    code, _, err = invoke("export", str(runs["dqn"]), "--onnx", str(out), "--states", "20")
+    one_line_error(code, err, "agent 0", "no valid ONNX model", "nothing written")
+    assert not out.exists()
+
+
 def test_errors(runs: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     needs_onnx()
     run = str(runs["dqn"])

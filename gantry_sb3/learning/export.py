@@ -469,11 +469,15 @@ def export_run(
         )
         scores, scores_name = score_network(model, algo)
         net = MaskedScores(scores, [a["global_id"] for a in actions], mask_dtype)
-        blob = onnx_bytes(net, len(features), len(actions), scores_name)
-        onnx.checker.check_model(onnx.load_from_string(blob))
-        session = ort.InferenceSession(blob, options, providers=["CPUExecutionProvider"])
-        rand_obs, rand_masks = random_states(len(features), len(actions), len(sim_obs), rng)
         what = f"agent {i} ({path})"
+        try:
+            blob = onnx_bytes(net, len(features), len(actions), scores_name)
+            onnx.checker.check_model(onnx.load_from_string(blob))
+            session = ort.InferenceSession(blob, options, providers=["CPUExecutionProvider"])
+        except Exception as exc:  # the exporter, the checker and onnxruntime raise many kinds
+            detail = " ".join(str(exc).split())[:300] or type(exc).__name__
+            raise ConfigError(f"{what}: no valid ONNX model ({detail}); nothing written") from exc
+        rand_obs, rand_masks = random_states(len(features), len(actions), len(sim_obs), rng)
         diff_sim, agree_sim, ties_sim = verify(session, model, net, sim_obs, sim_masks, what)
         diff_rand, agree_rand, ties_rand = verify(session, model, net, rand_obs, rand_masks, what)
         total = len(sim_obs) + len(rand_obs)
