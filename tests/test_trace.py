@@ -97,7 +97,16 @@ def test_trace_covers_failures_blocks_and_no_ops(tmp_path: Path) -> None:
     record_episode(line_of("exp5-failures-all-stations"), HeuristicController(), 3600.0, path, 1)
     evs = events(path)
     kinds = {e["ev"] for e in evs}
-    assert {"header", "start", "end", "move", "machine", "arrival", "episode_end"} <= kinds
+    assert kinds == {
+        "header",
+        "action",
+        "move",
+        "block",
+        "unblock",
+        "machine",
+        "arrival",
+        "episode_end",
+    }
     causes = {e["cause"] for e in evs if e["ev"] == "machine"}
     assert causes == {"loaded", "unloaded", "processed", "failed", "repaired"}
     assert evs[0]["format"] == FORMAT and evs[-1]["ev"] == "episode_end"
@@ -114,22 +123,24 @@ def test_trace_covers_failures_blocks_and_no_ops(tmp_path: Path) -> None:
             return line.actions.unload
 
     noop_path = tmp_path / "n.jsonl"
-    stats = record_episode(line_of("exp2-restricted"), Unloader(), 60.0, noop_path, 1)
-    noops = [e for e in events(noop_path) if e["ev"] == "end" and e["outcome"] == "invalid"]
-    starts = [e for e in events(noop_path) if e["ev"] == "start"]
-    assert len(starts) == sum(stats.invalid) > 0 and all(not e["valid"] for e in starts)
-    assert len(starts) - 2 <= len(noops) <= len(starts)  # all but those running at the end
+    stats = record_episode(line_of("exp2-restricted"), Unloader(), 61.0, noop_path, 1)
+    actions = [e for e in events(noop_path) if e["ev"] == "action"]
+    assert len(actions) == sum(stats.invalid) > 0 and all(not e["valid"] for e in actions)
+    running = [e for e in actions if e["outcome"] == "running"]
+    assert 0 < len(running) <= 2 and all(e["t"] == 61.0 and e["at"] is None for e in running)
+    assert all(e["outcome"] == "invalid" for e in actions if e not in running)
     assert trace_stats(noop_path) == stats
     path2 = tmp_path / "h.jsonl"
     stats2 = record_episode(line_of("exp1-all-stations"), HeuristicController(), 3600.0, path2, 0)
     blocks = [e for e in events(path2) if e["ev"] == "block"]
     assert blocks and sum(stats2.blocked_time) > 0
-    ends = [e for e in events(path2) if e["ev"] == "end"]
+    actions = [e for e in events(path2) if e["ev"] == "action"]
     # The blocked seconds of the actions add up to the loaders' blocked time.
     for i, total in enumerate(stats2.blocked_time):
         assert math.isclose(
-            sum(e["blocked"] for e in ends if e["loader"] == i), total, abs_tol=1e-6
+            sum(e["blocked"] for e in actions if e["loader"] == i), total, abs_tol=1e-6
         )
+    assert all(e["start"] <= e["t"] for e in actions)
 
 
 def test_an_eight_hour_trace_is_streamed(tmp_path: Path) -> None:
@@ -190,7 +201,7 @@ def test_the_writer_holds_no_events() -> None:
     run_episode(line, HeuristicController(), 4 * 3600.0)
     writer.close(line.time)
     n_events = sink.getvalue().count("\n")
-    assert n_events > 40_000
+    assert n_events > 30_000
     layout_size = line.n_loaders + line.n_stations
     for name in TraceWriter.__slots__:
         value = getattr(writer, name)
@@ -218,7 +229,8 @@ def garbled(good: Path, tmp_path: Path, name: str) -> Path:
     elif name == "cut-short":
         text = "".join(lines[: len(lines) // 2])
     elif name == "unknown-event":
-        text = "".join(lines[:3]) + '{"t":1.0,"ev":"teleport"}\n' + "".join(lines[3:])
+        t = json.loads(lines[2])["t"]
+        text = "".join(lines[:3]) + f'{{"t":{t},"ev":"teleport"}}\n' + "".join(lines[3:])
     elif name == "loader-out-of-range":
         text = (
             "".join(lines[:3]) + lines[3].replace('"loader":', '"loader":9', 1) + "".join(lines[4:])

@@ -29,8 +29,9 @@ VERSION = 1
 KINDS = ("drive", "load", "unload", "wait")  # by Kind value, as LineStats.actions counts them
 STATES = ("empty", "processing", "finished", "failed")  # by MachineState value
 CAUSES = ("loaded", "unloaded", "processed", "failed", "repaired")  # of a machine event
-OUTCOMES = ("none", "loaded", "unloaded", "delivered", "waited_blocking", "invalid")  # RewardType
-EVENT_TYPES = ("start", "end", "move", "block", "unblock", "machine", "arrival")
+# By RewardType value; "running": the action had not ended when the episode did.
+OUTCOMES = ("none", "loaded", "unloaded", "delivered", "waited_blocking", "invalid", "running")
+EVENT_TYPES = ("action", "move", "block", "unblock", "machine", "arrival")
 
 # The shortest text that reads back as the same float; for numpy floats too, whose repr is not.
 _r = float.__repr__
@@ -96,10 +97,16 @@ class TraceWriter:
     __slots__ = (
         "_block_since",
         "_blocked",
+        "_head",
+        "_heads",
         "_held",
         "_in_machine",
+        "_is_blocked",
+        "_machine_texts",
+        "_move_texts",
         "_n",
-        "_texts",
+        "_started",
+        "_tails",
         "_tx",
         "_write",
         "closed",
@@ -112,9 +119,17 @@ class TraceWriter:
         self._n = layout.n_stations
         self._write = stream.write
         self._tx = _TimeTexts()
-        self._texts: dict[tuple[int, ...], str] = {}  # an event's text after its time, by kind
+        # An event's text between its times depends on a few small integers (loader, action,
+        # station, outcome): each is built once per combination, so bounded by the layout.
+        self._heads: dict[tuple[int, int, int, bool], str] = {}
+        self._tails: dict[tuple[int, int], str] = {}
+        self._machine_texts: dict[tuple[int, int, int], str] = {}
+        self._move_texts: dict[tuple[int, int, int], str] = {}
+        self._head: list[str | None] = [None] * n_loaders  # the running action's text, or None
+        self._started = [0.0] * n_loaders  # its start
         self._block_since = [0.0] * n_loaders
-        self._blocked = [0.0] * n_loaders  # seconds blocked in the current action
+        self._is_blocked = [False] * n_loaders
+        self._blocked = [0.0] * n_loaders  # seconds blocked in the running action
         self._held = [-1] * n_loaders
         self._in_machine = [-1] * layout.n_stations
         self.closed = False
@@ -137,24 +152,25 @@ class TraceWriter:
         self._write(_json(header) + "\n")
 
     # ---- the line's hooks (LineTracer) ---------------------------------------------------
-    # An event's text after its time depends on a few small integers (loader, action,
-    # station, outcome): it is built once per combination, so bounded by the layout, and only
-    # the times and the part are formatted per event.
+    # One "action" line per action, written when it ends (at ``close`` for the ones still
+    # running): a start only notes what the line will need.
     def start(self, t: float, loader: int, action: int, pos: int, valid: bool) -> None:
-        self._blocked[loader] = 0.0
-        key = (0, loader, action, pos, valid)
-        rest = self._texts.get(key)
-        if rest is None:
+        key = (loader, action, pos, valid)
+        head = self._heads.get(key)
+        if head is None:
             n = self._n
             kind, to = ("drive", action) if action < n else (KINDS[action - n + 1], pos)
-            rest = self._texts[key] = (
-                f',"ev":"start","loader":{loader},"kind":"{kind}","action":{action},'
-                f'"from":{pos},"to":{to},"valid":{"true" if valid else "false"}}}\n'
+            head = self._heads[key] = (
+                f',"ev":"action","loader":{loader},"kind":"{kind}","action":{action},'
+                f'"from":{pos},"to":{to},"valid":{"true" if valid else "false"},"start":'
             )
-        self._write(f'{{"t":{self._tx[t]}{rest}')
+        self._head[loader] = head
+        self._started[loader] = t
+        self._blocked[loader] = 0.0
 
     def end(self, t: float, loader: int, kind: int, outcome: int, pos: int, part: int) -> None:
-        tt = self._tx[t]
+        tx = self._tx
+        tt = tx[t]
         after = ""
         if outcome == _LOADED:
             self._held[loader] = part
@@ -169,24 +185,23 @@ class TraceWriter:
                 after = f'{{"t":{tt}{self._machine_text(pos, _PROCESSING, 1)}{part}}}\n'
         else:
             part = -1
-        key = (1, loader, kind, outcome, pos)
-        rest = self._texts.get(key)
-        if rest is None:
-            rest = self._texts[key] = (
-                f',"ev":"end","loader":{loader},"kind":"{KINDS[kind]}","at":{pos},'
-                f'"outcome":"{OUTCOMES[outcome]}","blocked":'
-            )
+        key = (pos, outcome)
+        tail = self._tails.get(key)
+        if tail is None:
+            tail = self._tails[key] = f',"at":{pos},"outcome":"{OUTCOMES[outcome]}","blocked":'
         blocked = self._blocked[loader]
         self._write(
-            f'{{"t":{tt}{rest}{_r(blocked) if blocked else "0.0"},'
-            f'"part":{part if part >= 0 else "null"}}}\n{after}'
+            f'{{"t":{tt}{self._head[loader]}{tx[self._started[loader]]}{tail}'
+            f'{_r(blocked) if blocked else "0.0"},"part":{part if part >= 0 else "null"}}}\n'
+            f"{after}"
         )
+        self._head[loader] = None
 
     def _machine_text(self, station: int, state: int, cause: int) -> str:
-        key = (2, station, state, cause)
-        rest = self._texts.get(key)
+        key = (station, state, cause)
+        rest = self._machine_texts.get(key)
         if rest is None:
-            rest = self._texts[key] = (
+            rest = self._machine_texts[key] = (
                 f',"ev":"machine","station":{station},"state":"{STATES[state]}",'
                 f'"cause":"{CAUSES[cause]}","part":'
             )
@@ -194,18 +209,20 @@ class TraceWriter:
 
     def move(self, t: float, loader: int, frm: int, to: int, depart: float, arrive: float) -> None:
         tx = self._tx
-        key = (3, loader, frm, to)
-        rest = self._texts.get(key)
+        key = (loader, frm, to)
+        rest = self._move_texts.get(key)
         if rest is None:
-            rest = self._texts[key] = f',"ev":"move","loader":{loader},"from":{frm},"to":{to},'
+            rest = self._move_texts[key] = f',"ev":"move","loader":{loader},"from":{frm},"to":{to},'
         self._write(f'{{"t":{tx[t]}{rest}"depart":{tx[depart]},"arrive":{tx[arrive]}}}\n')
 
     def block(self, t: float, loader: int, at: int, by: int) -> None:
         self._block_since[loader] = t
+        self._is_blocked[loader] = True
         self._write(f'{{"t":{self._tx[t]},"ev":"block","loader":{loader},"at":{at},"by":{by}}}\n')
 
     def unblock(self, t: float, loader: int) -> None:
         self._blocked[loader] += t - self._block_since[loader]
+        self._is_blocked[loader] = False
         self._write(f'{{"t":{self._tx[t]},"ev":"unblock","loader":{loader}}}\n')
 
     def machine(self, t: float, station: int, state: int) -> None:
@@ -223,10 +240,22 @@ class TraceWriter:
 
     # ---- end of the episode --------------------------------------------------------------
     def close(self, t: float) -> None:
-        """The episode ended at ``t`` (the line's time at its horizon): the last line."""
-        if not self.closed:
-            self._write(f'{{"t":{_r(float(t))},"ev":"episode_end"}}\n')
-            self.closed = True
+        """The episode ended at ``t`` (the line's time at its horizon): the actions still
+        running (outcome ``running``, blocked so far), then the last line."""
+        if self.closed:
+            return
+        tt = _r(float(t))
+        for i, head in enumerate(self._head):
+            if head is not None:
+                blocked = self._blocked[i] + (
+                    t - self._block_since[i] if self._is_blocked[i] else 0.0
+                )
+                self._write(
+                    f'{{"t":{tt}{head}{_r(self._started[i])},"at":null,"outcome":"running",'
+                    f'"blocked":{_r(float(blocked))},"part":null}}\n'
+                )
+        self._write(f'{{"t":{tt},"ev":"episode_end"}}\n')
+        self.closed = True
 
 
 def record_episode(
@@ -304,12 +333,12 @@ class TraceHeader:
 _HEADER_KEYS = ("stations", "station_step", "position", "steps", "areas", "start_stations")
 _NUMBER = (int, float)
 # Required keys per event type and what they hold: "loader", "station" (an index, checked
-# against the header), "time" (a number), "kind"/"state"/"outcome" (a name), "bool".
+# against the header; "place": a station or null), "part" (an integer or null), "int", "time"
+# (a number), "bool", "kind"/"state"/"outcome"/"cause" (a name).
 _FIELDS: dict[str, dict[str, str]] = {
-    "start": {"loader": "loader", "kind": "kind", "action": "int", "from": "station",
-              "to": "station", "valid": "bool"},
-    "end": {"loader": "loader", "kind": "kind", "at": "station", "outcome": "outcome",
-            "blocked": "time", "part": "part"},
+    "action": {"loader": "loader", "kind": "kind", "action": "int", "from": "station",
+               "to": "station", "valid": "bool", "start": "time", "at": "place",
+               "outcome": "outcome", "blocked": "time", "part": "part"},
     "move": {"loader": "loader", "from": "station", "to": "station", "depart": "time",
              "arrive": "time"},
     "block": {"loader": "loader", "at": "station", "by": "loader"},
@@ -455,13 +484,13 @@ class TraceReader:
                 if key not in ev:
                     raise self._fail(f"{kind} event lacks {key!r}")
                 value = ev[key]
-                if what in ("loader", "station", "int", "part"):
-                    if value is None and what == "part":
+                if what in ("loader", "station", "place", "int", "part"):
+                    if value is None and what in ("part", "place"):
                         continue
                     if type(value) is not int:
                         raise self._fail(f"{kind} event: {key} is not an integer: {value!r}")
                     size = n_loaders if what == "loader" else n_stations
-                    if what in ("loader", "station") and not 0 <= value < size:
+                    if what in ("loader", "station", "place") and not 0 <= value < size:
                         raise self._fail(f"{kind} event: {key} {value} out of range 0..{size - 1}")
                 elif what == "time":
                     if not isinstance(value, _NUMBER) or isinstance(value, bool):
@@ -496,13 +525,12 @@ def trace_stats(path: str | os.PathLike[str]) -> LineStats:
         deliveries: list[float] = []
         for ev in reader:
             kind = ev["ev"]
-            if kind == "start":
-                counts[ev["loader"]][KINDS.index(ev["kind"])] += 1
-                if not ev["valid"]:
-                    invalid[ev["loader"]] += 1
-            elif kind == "end":
-                outcome = ev["outcome"]
+            if kind == "action":
                 i = ev["loader"]
+                counts[i][KINDS.index(ev["kind"])] += 1
+                if not ev["valid"]:
+                    invalid[i] += 1
+                outcome = ev["outcome"]
                 if outcome == "loaded":
                     holding[i] = True
                     if ev["at"] == 0:
@@ -589,7 +617,6 @@ def read_timeline(
         hi = math.inf if end is None else end
         loaders = [LoaderTimeline() for _ in range(header.n_loaders)]
         machines: dict[int, list[tuple[float, float, str]]] = {s: [] for s in header.machines}
-        open_action: list[tuple[float, str, bool] | None] = [None] * header.n_loaders
         open_block: list[float | None] = [None] * header.n_loaders
         state_since: dict[int, tuple[float, str]] = {s: (0.0, "empty") for s in header.machines}
         deliveries: list[float] = []
@@ -603,16 +630,11 @@ def read_timeline(
         for ev in reader:
             kind = ev["ev"]
             t = float(ev["t"])
-            if kind == "start":
-                open_action[ev["loader"]] = (t, ev["kind"], ev["valid"])
-            elif kind == "end":
+            if kind == "action":
                 i = ev["loader"]
-                opened = open_action[i]
-                if opened is not None:
-                    t0, k, valid = opened
-                    if keep(t0, t):
-                        loaders[i].actions.append((max(t0, start), min(t, hi), k, valid))
-                    open_action[i] = None
+                t0 = float(ev["start"])
+                if keep(t0, t):
+                    loaders[i].actions.append((max(t0, start), min(t, hi), ev["kind"], ev["valid"]))
                 outcome = ev["outcome"]
                 if outcome in ("loaded", "unloaded", "delivered"):
                     held = ev["part"] if outcome == "loaded" else -1
@@ -653,10 +675,8 @@ def read_timeline(
         episode_end = reader.end_time
         assert episode_end is not None
     stop = min(hi, episode_end)
-    # What is still going on at the episode's end is drawn up to it.
-    for i, opened in enumerate(open_action):
-        if opened is not None and keep(opened[0], episode_end):
-            loaders[i].actions.append((max(opened[0], start), stop, opened[1], opened[2]))
+    # What is still going on at the episode's end is drawn up to it (running actions are in
+    # the trace, ended there).
     for i, t0 in enumerate(open_block):
         if t0 is not None and keep(t0, episode_end):
             loaders[i].blocked.append((max(t0, start), stop))
