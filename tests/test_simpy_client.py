@@ -3,7 +3,8 @@
 The fake server (an httpx MockTransport) checks every request against the contract of issue 15
 (docs/bridge.md): the bodies' fields and types, STATE, and that each reported outcome is what
 the previous answer could achieve in the previous STATE. It answers random actions, or a small
-rule on STATE alone, whose throughput is compared with the same rule on the built-in line.
+rule on STATE alone, whose throughput is compared with the same rule on the built-in line. The
+last test drives `gantry-sb3 train --listen` itself over loopback.
 """
 
 from __future__ import annotations
@@ -419,3 +420,51 @@ def test_the_server_sets_the_episode_length_and_the_budget() -> None:
     results = client.run_episodes(args, server.transport)
     assert len(results) == 2 == len(server.episodes)  # it stops when the server says so
     assert [ep["time"] for ep in server.episodes.values()] == [900, 900]
+
+
+def test_the_client_trains_gantry_sb3_over_http(tmp_path: Path) -> None:
+    """End to end: `gantry-sb3 train --listen` on loopback, driven by the client."""
+    import socket
+    import subprocess
+    import time
+
+    from gantry_sb3.learning.rundir import read_metrics
+
+    pytest.importorskip("gantry_sb3.bridge", reason="no HTTP server (gantry_sb3.bridge) yet")
+    pytest.importorskip("fastapi", reason="the server needs the [bridge] extra")
+    pytest.importorskip("uvicorn", reason="the server needs the [bridge] extra")
+    with socket.socket() as s:  # a free loopback port
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    config = tmp_path / "tiny.yaml"
+    config.write_text(
+        "line:\n  steps: 3\n  machines_per_step: 2\n  loaders:\n"
+        "    - {area: [Conveyor_In, Station_D]}\n    - {area: [Station_C, Conveyor_Out]}\n"
+        "env: {episode_minutes: 2.0}\nagent: {learning_starts: 100, buffer_size: 5000}\n"
+    )
+    run = tmp_path / "run"
+    cmd = [sys.executable, "-m", "gantry_sb3", "train", "-c", str(config), "--episodes", "3"]
+    cmd += ["--listen", f"127.0.0.1:{port}", "--token", "t0k", "--run-dir", str(run)]
+    server = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and server.poll() is None:
+            with socket.socket() as s:
+                if s.connect_ex(("127.0.0.1", port)) == 0:
+                    break
+            time.sleep(0.2)
+        assert server.poll() is None, server.communicate()[1]
+        args = argparse.Namespace(
+            url=f"http://127.0.0.1:{port}", token="t0k", episodes=5, hours=None, seed=0, config=None
+        )
+        results = client.run_episodes(args)
+        _, err = server.communicate(timeout=120)
+    finally:
+        if server.poll() is None:
+            server.kill()
+            server.wait()
+    assert server.returncode == 0, err
+    assert len(results) == 3  # the server's budget, though the client offered 5
+    rows = read_metrics(run / "metrics.csv")
+    assert [r["throughput_per_hour"] for r in rows] == pytest.approx(results)
+    assert (run / "agent_0" / "best.zip").is_file() and (run / "agent_1" / "final.zip").is_file()
