@@ -23,7 +23,10 @@ one-element integer array (as SB3 passes them); anything else raises ValueError 
 ``throughput_per_hour`` (running), ``action_mask``, ``exploration_mask``, ``penalty`` (float32
 P(s)) for the returned state; at the episode end also ``episode_stats``
 (:class:`~gantry_sb3.sim.backend.LineStats`; not when the line was closed).
-``reset`` info has ``sim_time`` and the three mask entries.
+``reset`` info has ``sim_time`` and the three mask entries. With a ``rule``
+(:class:`~gantry_sb3.wrappers.decision.RuleAdvisor`, one shared by the views of the line), the
+infos of requests (reset, and steps that end at one) also carry ``rule_action``: the rule's
+local action there, within the mask (see :mod:`~gantry_sb3.wrappers.info_keys`).
 """
 
 from __future__ import annotations
@@ -35,7 +38,7 @@ import numpy as np
 from gymnasium import spaces
 
 from gantry_sb3.sim.backend import Completion, index_of
-from gantry_sb3.wrappers.decision import LoaderDecision
+from gantry_sb3.wrappers.decision import LoaderDecision, RuleAdvisor
 from gantry_sb3.wrappers.shared import SharedLine
 
 
@@ -44,7 +47,7 @@ class AgentView(gym.Env):
 
     metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012 (gymnasium's convention)
 
-    def __init__(self, shared: SharedLine, loader: int) -> None:
+    def __init__(self, shared: SharedLine, loader: int, rule: RuleAdvisor | None = None) -> None:
         super().__init__()
         shared.register(loader)
         self.shared = shared
@@ -52,6 +55,7 @@ class AgentView(gym.Env):
         line = shared.line
         self._line = line
         self.decision = decision = LoaderDecision(line, loader, shared.env_config)
+        decision.rule = rule
         self.rules = decision.rules
         self.actions = decision.actions
         self.action_names: list[str] = list(self.actions.names)
@@ -73,8 +77,10 @@ class AgentView(gym.Env):
         self._end_pending = not self._in_episode
         line = self._line
         self._t_request = line.time
-        obs = self.decision.observe()
-        return obs, self.decision.mask_info({"sim_time": line.time})
+        decision = self.decision
+        obs = decision.observe()
+        info = decision.mask_info({"sim_time": line.time})
+        return obs, decision.advise(info) if self._in_episode else info
 
     def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         n = self._n_actions
@@ -95,7 +101,8 @@ class AgentView(gym.Env):
             reward = self._rewards.reward(i, c)
             self._t_request = line.time
             obs = decision.observe()
-            return obs, reward, False, False, decision.request_info(c.step_seconds, c)
+            info = decision.advise(decision.request_info(c.step_seconds, c))
+            return obs, reward, False, False, info
         # Episode end (or stop). An action that completed exactly at the end keeps its reward;
         # one still running is unfinished and earns nothing.
         self._in_episode = False

@@ -18,6 +18,10 @@ length 0 after it); actions still running are cut off and earn nothing.
 
 Actions are global ids: Python or numpy integers, or a 0-d or one-element integer array;
 anything else raises ValueError or TypeError.
+
+With a ``rule`` (:class:`~gantry_sb3.wrappers.decision.RuleAdvisor`), the infos of requests also
+carry ``rule_action``: the rule's global action for the requesting loader, within the mask
+(see :mod:`~gantry_sb3.wrappers.info_keys`).
 """
 
 from __future__ import annotations
@@ -32,7 +36,12 @@ from gantry_sb3.config.env import EnvConfig
 from gantry_sb3.config.line import LineConfig
 from gantry_sb3.sim.episode import Episode
 from gantry_sb3.sim.factory import make_line
-from gantry_sb3.wrappers.decision import REWARD_NAMES, GlobalDecision, throughput_per_hour
+from gantry_sb3.wrappers.decision import (
+    REWARD_NAMES,
+    GlobalDecision,
+    RuleAdvisor,
+    throughput_per_hour,
+)
 from gantry_sb3.wrappers.info_keys import DURATION
 from gantry_sb3.wrappers.rewards import RewardCalculator
 
@@ -47,6 +56,7 @@ class GlobalView(gym.Env):
         line_config: LineConfig,
         env_config: EnvConfig | None = None,
         seed: int | None = None,
+        rule: RuleAdvisor | None = None,
     ) -> None:
         super().__init__()
         self.env_config = cfg = env_config if env_config is not None else EnvConfig()
@@ -55,6 +65,7 @@ class GlobalView(gym.Env):
         self.episode = Episode(line, self.end_time)  # no players: every request is the agent's
         self.rewards = RewardCalculator(cfg.rewards, line.n_steps, line.n_loaders)
         self.decision = GlobalDecision(line, cfg)
+        self.decision.rule = rule
         self.observation_space = self.decision.space
         self.action_space = spaces.Discrete(self.decision.n_actions)
         self.action_names: list[str] = list(self.decision.action_names)
@@ -84,7 +95,8 @@ class GlobalView(gym.Env):
         self.rewards.reset()
         self._loader = self.episode.next_decision()
         obs = self.decision.observe(self._loader)
-        return obs, self.decision.mask_info({"sim_time": self.line.time, "loader": self._loader})
+        info = self.decision.mask_info({"sim_time": self.line.time, "loader": self._loader})
+        return obs, self.decision.advise(info)
 
     def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         line = self.line
@@ -122,7 +134,8 @@ class GlobalView(gym.Env):
             valid=c.valid,
             loader_duration=c.step_seconds,
         )
-        return self.decision.observe(j), reward, False, False, self.decision.mask_info(info)
+        obs = self.decision.observe(j)
+        return obs, reward, False, False, self.decision.advise(self.decision.mask_info(info))
 
     # ------------------------------------------------------------------ masks
     def action_masks(self) -> np.ndarray:

@@ -17,6 +17,12 @@ last step of an episode, the terminal state, not the next episode's first one).
   ``penalty`` times ``~ACTION_MASK``.
 - ``DURATION``: float, the simulated time the step took, from the agent's request to its next
   one (step infos only); the learner discounts the transition by γ^duration. Default: 1.
+- ``RULE_ACTION``: int, the action a hand-written rule (a FIFO or heuristic controller) takes in
+  this state, in the env's action ids and allowed by the action mask: a drive the mask bars
+  becomes the allowed drive on the way nearest to its target, else wait; -1 where a load or
+  unload of the rule is barred. Only envs with a rule attached send it, and only for decision
+  states (reset infos, step infos that end at a request; not an episode's end). A learner
+  guided by the rule (warm-up, exploration, margin loss) needs it. Default: no rule action.
 
 This module imports nothing, so envs and learners can share it without depending on each other.
 """
@@ -27,5 +33,6 @@ ACTION_MASK = "action_mask"
 EXPLORATION_MASK = "exploration_mask"
 PENALTY = "penalty"
 DURATION = "duration"
+RULE_ACTION = "rule_action"
 
-__all__ = ["ACTION_MASK", "DURATION", "EXPLORATION_MASK", "PENALTY"]
+__all__ = ["ACTION_MASK", "DURATION", "EXPLORATION_MASK", "PENALTY", "RULE_ACTION"]

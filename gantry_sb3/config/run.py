@@ -7,7 +7,16 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, NonNegativeInt, PositiveFloat, PositiveInt
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    NonNegativeFloat,
+    NonNegativeInt,
+    PositiveFloat,
+    PositiveInt,
+    model_validator,
+)
 
 from gantry_sb3.config.env import EnvConfig
 from gantry_sb3.config.files import ConfigError, load_raw, validate_section
@@ -54,9 +63,62 @@ class AgentConfig(_Strict):
     double_q: bool = Field(
         default=False, description="dqn: Double DQN targets with the penalty mask (not the study's)"
     )
+    guide_rule: Literal["none", "fifo", "heuristic"] = Field(
+        default="none",
+        description="dqn: a hand-written rule whose decisions guide learning (the env then asks "
+        "it at every decision): the warm-up, rule_share and the margin loss below; none: the "
+        "study's DQN",
+    )
+    rule_warmup: bool = Field(
+        default=True,
+        description="with a guide_rule: the learning_starts warm-up takes the rule's actions "
+        "(within the masks) instead of uniform random ones",
+    )
+    rule_share: float = Field(
+        default=0.0,
+        ge=0,
+        le=1,
+        description="with a guide_rule: the share of ε-steps (random actions) that take the "
+        "rule's action instead of a uniform masked random one",
+    )
+    rule_share_decay: float = Field(
+        default=1.0,
+        gt=0,
+        le=1,
+        description="rule_share is multiplied by this at each episode end once training has begun",
+    )
+    margin_loss_weight: NonNegativeFloat = Field(
+        default=0.0,
+        description="with a guide_rule: weight of a large-margin loss (DQfD) on the transitions "
+        "whose action the rule chose; 0: off",
+    )
+    margin: NonNegativeFloat = Field(
+        default=0.8,
+        description="the margin by which Q of the rule's action should lead every other allowed "
+        "action",
+    )
+    margin_anneal_episodes: PositiveInt = Field(
+        default=200,
+        description="the margin loss's weight falls linearly to 0 over this many episodes once "
+        "training has begun",
+    )
     ppo_learning_rate: PositiveFloat = 3e-4
     ppo_n_steps: PositiveInt = 1024
     ppo_batch_size: PositiveInt = 64
+
+    @model_validator(mode="after")
+    def _check_rule_guidance(self) -> AgentConfig:
+        if self.guide_rule == "none":
+            if self.rule_share > 0 or self.margin_loss_weight > 0:
+                raise ValueError("rule_share and margin_loss_weight need a guide_rule")
+            return self
+        if self.algo != "dqn":
+            raise ValueError(f"guide_rule needs algo dqn, not {self.algo}")
+        if self.margin_loss_weight > 0 and not self.rule_warmup and self.rule_share == 0:
+            raise ValueError(
+                "margin_loss_weight needs demonstrations: rule_warmup true or rule_share > 0"
+            )
+        return self
 
 
 class TrainingConfig(_Strict):

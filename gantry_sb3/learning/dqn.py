@@ -18,10 +18,14 @@ Plus the study's exploration schedule (ε multiplied by λ at each episode end o
 begun), training cadence (a gradient step with probability p after each decision and one at each
 episode end, target sync every N episodes) and a numpy fast path for single decisions.
 
+Optionally guided by a hand-written rule (:mod:`gantry_sb3.learning.demonstrations`): warm-up
+from the rule's actions, the rule in a decaying share of ε-steps, a large-margin loss on the
+rule's transitions; all off by default.
+
 Env interface (all optional; without it ``MaskedDQN`` behaves like plain SB3 DQN): the info keys
 of :mod:`gantry_sb3.wrappers.info_keys` (``ACTION_MASK``, ``EXPLORATION_MASK``, ``PENALTY``,
-``DURATION``) in step and reset infos; ``env.action_masks()`` is the fallback for the current
-state when the infos lack them.
+``DURATION``; ``RULE_ACTION`` when guided by a rule) in step and reset infos;
+``env.action_masks()`` is the fallback for the current state when the infos lack them.
 
 Several models can learn in one process, each in its own thread: each has its own numpy
 generators, and they can share one ε (``share_exploration``). Call ``torch.set_num_threads(1)``
@@ -48,8 +52,20 @@ from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecNormalize
 from stable_baselines3.dqn.policies import CnnPolicy, DQNPolicy, QNetwork
 
+from gantry_sb3.learning.demonstrations import (
+    NO_RULE_ACTION,
+    RuleGuidance,
+    large_margin_loss,
+    rule_guided_actions,
+)
 from gantry_sb3.learning.fast_policy import NumpyQNetwork
-from gantry_sb3.wrappers.info_keys import ACTION_MASK, DURATION, EXPLORATION_MASK, PENALTY
+from gantry_sb3.wrappers.info_keys import (
+    ACTION_MASK,
+    DURATION,
+    EXPLORATION_MASK,
+    PENALTY,
+    RULE_ACTION,
+)
 
 SelfMaskedDQN = TypeVar("SelfMaskedDQN", bound="MaskedDQN")
 
@@ -66,7 +82,8 @@ SB3_SCHEDULES: dict[str, Any] = {
 class MaskedReplayBufferSamples(NamedTuple):
     """
     ``ReplayBufferSamples`` (same leading fields, so SB3's code reads them as its own) plus the
-    penalty vectors of both states. ``discounts`` holds γ^d when the buffer discounts by
+    penalty vectors of both states and the demonstrated actions (shape (batch, 1), -1 where the
+    transition is no demonstration). ``discounts`` holds γ^d when the buffer discounts by
     duration, else None (DQN then uses γ).
     """
 
@@ -78,14 +95,16 @@ class MaskedReplayBufferSamples(NamedTuple):
     discounts: th.Tensor | None
     penalties: th.Tensor
     next_penalties: th.Tensor
+    demo_actions: th.Tensor | None = None
 
 
 class MaskedReplayBuffer(ReplayBuffer):
     """
     Replay buffer with entries (s, P(s), a, r, s', P(s'), d): the penalty vectors of both states
-    and the duration of the transition, given to ``add`` by the algorithm. Samples carry
-    ``discounts`` γ^d when ``gamma`` is set (``MaskedDQN`` sets it from its own γ unless
-    ``duration_discount=False``).
+    and the duration of the transition, given to ``add`` by the algorithm; and, for rule-guided
+    learning, which transitions are demonstrations (``demo_actions``: the rule's action where it
+    chose the action, -1 elsewhere). Samples carry ``discounts`` γ^d when ``gamma`` is set
+    (``MaskedDQN`` sets it from its own γ unless ``duration_discount=False``).
 
     Samples with its own generator ``rng`` (the model hands it one seeded from its seed), so models
     sharing a process do not draw from numpy's global stream. Same arguments as ``ReplayBuffer``,
@@ -97,6 +116,7 @@ class MaskedReplayBuffer(ReplayBuffer):
     penalties: np.ndarray
     next_penalties: np.ndarray
     durations: np.ndarray
+    demo_actions: np.ndarray
 
     def __init__(
         self,
@@ -127,6 +147,7 @@ class MaskedReplayBuffer(ReplayBuffer):
         self.penalties = np.zeros(shape, dtype=np.float32)
         self.next_penalties = np.zeros(shape, dtype=np.float32)
         self.durations = np.ones((self.buffer_size, self.n_envs), dtype=np.float32)
+        self.demo_actions = np.full((self.buffer_size, self.n_envs), NO_RULE_ACTION, np.int64)
         self.rng = np.random.default_rng()
 
     def add(
@@ -140,15 +161,18 @@ class MaskedReplayBuffer(ReplayBuffer):
         penalties: np.ndarray | None = None,
         next_penalties: np.ndarray | None = None,
         durations: np.ndarray | None = None,
+        demo_actions: np.ndarray | None = None,
     ) -> None:
         """
         As ``ReplayBuffer.add``, plus ``penalties`` P(s) and ``next_penalties`` P(s'), shape
-        (n_envs, n_actions), and ``durations``, shape (n_envs,). Missing ones store 0 / 0 / 1.
+        (n_envs, n_actions), ``durations`` and ``demo_actions``, shape (n_envs,). Missing ones
+        store 0 / 0 / 1 / -1 (no demonstration).
         """
         # Written before super().add() advances self.pos
         self.penalties[self.pos] = 0.0 if penalties is None else penalties
         self.next_penalties[self.pos] = 0.0 if next_penalties is None else next_penalties
         self.durations[self.pos] = 1.0 if durations is None else durations
+        self.demo_actions[self.pos] = NO_RULE_ACTION if demo_actions is None else demo_actions
         super().add(obs, next_obs, action, reward, done, infos)
 
     def sample(self, batch_size: int, env: VecNormalize | None = None) -> MaskedReplayBufferSamples:  # type: ignore[override]
@@ -205,6 +229,7 @@ class MaskedReplayBuffer(ReplayBuffer):
             discounts=discounts,
             penalties=to_torch(pick(self.penalties, batch_inds)),
             next_penalties=to_torch(pick(self.next_penalties, batch_inds)),
+            demo_actions=to_torch(pick(self.demo_actions, batch_inds).reshape(-1, 1)),
         )
 
 
@@ -408,6 +433,9 @@ class MaskedDQN(DQN):
         MLP on a Box observation (same actions as torch, several times faster per decision)
     :param double_q: Double DQN targets (the online network picks the next action, the target
         network values it), with the penalty on both; off by default, as in the study
+    :param rule_guidance: learning guided by a hand-written rule whose actions the env sends
+        (``RULE_ACTION``): warm-up, exploration share, margin loss
+        (:class:`~gantry_sb3.learning.demonstrations.RuleGuidance`); default: none, the study's
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
@@ -431,6 +459,7 @@ class MaskedDQN(DQN):
         drive_exploration: bool = True,
         fast_inference: bool = True,
         double_q: bool = False,
+        rule_guidance: RuleGuidance | None = None,
         _init_setup_model: bool = True,
         **kwargs: Any,
     ) -> None:
@@ -463,6 +492,14 @@ class MaskedDQN(DQN):
         self.drive_exploration = drive_exploration
         self.fast_inference = fast_inference
         self.double_q = double_q
+        self.rule_guidance = rule_guidance if rule_guidance is not None else RuleGuidance()
+        # Episodes ended since training began: the clock of the rule share and the margin weight
+        self._training_episodes = 0
+        # The rule's action in the current / next state per env (None: not guided), and which
+        # of the actions just sampled the rule chose
+        self._rule_actions: np.ndarray | None = None
+        self._next_rule_actions: np.ndarray | None = None
+        self._by_rule: np.ndarray | None = None
         # Gradient steps owed to the study's cadence, consumed by the next train() call
         self._due_gradient_steps = 0
         self._n_episodes = 0
@@ -588,6 +625,9 @@ class MaskedDQN(DQN):
 
     def load_replay_buffer(self, path: Any, truncate_last_traj: bool = True) -> None:
         super().load_replay_buffer(path, truncate_last_traj)
+        if not hasattr(self.replay_buffer, "demo_actions"):  # pickled before it held them
+            shape = (self.replay_buffer.buffer_size, self.replay_buffer.n_envs)
+            self.replay_buffer.demo_actions = np.full(shape, NO_RULE_ACTION, np.int64)
         # Sampling continues the model's generator (saved with the model), not the pickled copy
         self.replay_buffer.rng = self._replay_rng
         # The model's γ decides the discounts (buffers pickled before they held γ lack it)
@@ -621,6 +661,16 @@ class MaskedDQN(DQN):
             self._restrictions = ActionRestrictions(n_envs, n_actions, self.penalty)
             self._next_restrictions = ActionRestrictions(n_envs, n_actions, self.penalty)
             self._durations = np.ones(n_envs, dtype=np.float32)
+            self._rule_actions = self._next_rule_actions = self._by_rule = None
+            if self.rule_guidance.active:
+                self._rule_actions = np.full(n_envs, NO_RULE_ACTION, np.int64)
+                self._next_rule_actions = self._rule_actions.copy()
+                self._by_rule = np.zeros(n_envs, dtype=bool)
+                if not any(RULE_ACTION in info for info in _innermost(self.env).reset_infos):
+                    raise ValueError(
+                        f"rule guidance needs the env to send the rule's actions (info key "
+                        f"{RULE_ACTION!r}); give the views a rule (AgentView(..., rule=...))"
+                    )
             self._read_current_restrictions(list(range(n_envs)))
         return result
 
@@ -631,10 +681,13 @@ class MaskedDQN(DQN):
         assert self.env is not None and self._restrictions is not None
         reset_infos = _innermost(self.env).reset_infos
         unknown = []
+        rule_actions = self._rule_actions
         for i in indices:
             if not self._restrictions.read_info(i, reset_infos[i]):
                 self._restrictions.clear(i)
                 unknown.append(i)
+            if rule_actions is not None:
+                rule_actions[i] = reset_infos[i].get(RULE_ACTION, NO_RULE_ACTION)
         self._ask_env_masks(self._restrictions, unknown)
 
     def _ask_env_masks(self, restrictions: ActionRestrictions, indices: list[int]) -> None:
@@ -686,9 +739,27 @@ class MaskedDQN(DQN):
         n_envs: int = 1,
     ) -> tuple[np.ndarray, np.ndarray]:
         # Warm-up explores too, but unlike SB3 only among the allowed actions
-        eps = 1.0 if self.num_timesteps < learning_starts else self.exploration_rate
-        assert self._last_obs is not None and self._restrictions is not None
-        actions = self._select_actions(self._last_obs, self._restrictions, eps)  # type: ignore[arg-type]
+        warmup = self.num_timesteps < learning_starts
+        eps = 1.0 if warmup else self.exploration_rate
+        obs, restrictions = self._last_obs, self._restrictions
+        assert obs is not None and restrictions is not None
+        share = 0.0
+        if self._rule_actions is not None:
+            share = self.rule_guidance.exploration_share(warmup, self._training_episodes)
+        if share == 0.0:  # not guided, or no rule actions now: the study's choice
+            if self._by_rule is not None:
+                self._by_rule[:] = False
+            actions = self._select_actions(obs, restrictions, eps)  # type: ignore[arg-type]
+            return actions, actions
+        assert self._rule_actions is not None
+        actions, self._by_rule = rule_guided_actions(
+            self._rng,  # type: ignore[arg-type]
+            eps,
+            share,
+            self._rule_actions,
+            restrictions,
+            lambda: self._greedy_actions(obs, restrictions),  # type: ignore[arg-type]
+        )
         return actions, actions
 
     def _store_transition(
@@ -700,14 +771,21 @@ class MaskedDQN(DQN):
         dones: np.ndarray,
         infos: list[dict[str, Any]],
     ) -> None:
-        """SB3's ``_store_transition`` (non-Dict observations) plus P(s), P(s') and durations."""
+        """SB3's ``_store_transition`` (non-Dict observations) plus P(s), P(s'), durations and,
+        when guided by a rule, the demonstrated actions."""
         assert self._restrictions is not None and self._next_restrictions is not None
         assert self._durations is not None
         current, following = self._restrictions, self._next_restrictions
+        next_rule_actions = self._next_rule_actions
+        demo_actions = None
+        if self._by_rule is not None:
+            demo_actions = np.where(self._by_rule, buffer_action, NO_RULE_ACTION)
         # P(s'): for an env whose episode ended, its step info still describes the terminal state
         unknown = []
         for i, info in enumerate(infos):
             self._durations[i] = info.get(DURATION, 1.0)
+            if next_rule_actions is not None:
+                next_rule_actions[i] = info.get(RULE_ACTION, NO_RULE_ACTION)
             if not following.read_info(i, info):
                 following.clear(i)
                 if not dones[i]:
@@ -741,6 +819,7 @@ class MaskedDQN(DQN):
             penalties=current.penalty,  # type: ignore[call-arg]
             next_penalties=following.penalty,
             durations=self._durations,
+            demo_actions=demo_actions,
         )
         self._last_obs = new_obs  # type: ignore[assignment]
         if self._vec_normalize_env is not None:
@@ -748,6 +827,8 @@ class MaskedDQN(DQN):
 
         # s' is the new current state, except where an episode ended: there it is the reset state
         self._restrictions, self._next_restrictions = following, current
+        if next_rule_actions is not None:
+            self._rule_actions, self._next_rule_actions = next_rule_actions, self._rule_actions
         if done_envs:
             self._read_current_restrictions(done_envs)
         self._n_done = len(done_envs)
@@ -768,6 +849,7 @@ class MaskedDQN(DQN):
                 self._sync_target()
 
         if self.num_timesteps > self.learning_starts:  # training has begun (as in SB3's learn)
+            self._training_episodes += n_done
             if self.gradient_step_prob is not None:
                 p = self.gradient_step_prob
                 # One Bernoulli draw per decision (a scalar draw is much cheaper than binomial)
@@ -786,6 +868,9 @@ class MaskedDQN(DQN):
         if self.drive_exploration and self.exploration_decay is None:
             self.exploration_rate = self.exploration_schedule(self._current_progress_remaining)
         self.logger.record("rollout/exploration_rate", self.exploration_rate)
+        if self.rule_guidance.share > 0:
+            share = self.rule_guidance.exploration_share(False, self._training_episodes)
+            self.logger.record("rollout/rule_share", share)
 
     def _sync_target(self) -> None:
         polyak_update(self.q_net.parameters(), self.q_net_target.parameters(), self.tau)
@@ -831,7 +916,8 @@ class MaskedDQN(DQN):
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
 
-        losses, q_max = [], []
+        losses, q_max, margin_losses = [], [], []
+        margin_weight = self.rule_guidance.margin_weight(self._training_episodes)
         for _ in range(gradient_steps):
             replay_data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
             target_q_values = self._td_target(replay_data)
@@ -839,7 +925,17 @@ class MaskedDQN(DQN):
             q_values = self.q_net(replay_data.observations) - replay_data.penalties
             current_q_values = th.gather(q_values, dim=1, index=replay_data.actions.long())
             loss = th.nn.functional.smooth_l1_loss(current_q_values, target_q_values)
-            losses.append(loss.item())
+            losses.append(loss.item())  # the TD loss; the margin loss is logged apart
+            if margin_weight > 0 and replay_data.demo_actions is not None:
+                # On the allowed actions Q − P is Q: the max of J_E runs over those only
+                margin_loss = large_margin_loss(
+                    q_values,
+                    replay_data.demo_actions,
+                    replay_data.penalties == 0,
+                    self.rule_guidance.margin,
+                )
+                margin_losses.append(margin_loss.item())
+                loss = loss + margin_weight * margin_loss
             q_max.append(q_values.detach().amax(dim=1).mean().item())
 
             # What optimizer.zero_grad() does (set_to_none), without its profiler scope (~25 µs)
@@ -855,6 +951,9 @@ class MaskedDQN(DQN):
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         self.logger.record("train/loss", _mean(losses))
         self.logger.record("train/q_max_mean", _mean(q_max))
+        if margin_losses:
+            self.logger.record("train/margin_loss", _mean(margin_losses))
+            self.logger.record("train/margin_weight", margin_weight)
 
     # -- acting ---------------------------------------------------------------------------------
 

@@ -10,6 +10,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.vec_env import VecEnv
 
 from gantry_sb3.config.run import AgentConfig
+from gantry_sb3.learning.demonstrations import RuleGuidance
 from gantry_sb3.learning.dqn import MaskedDQN
 
 # Plain DQN has no episode-based target sync: steps between syncs, about ten episodes' worth.
@@ -67,6 +68,7 @@ def build_model(
             exploration_decay=agent.epsilon_decay,
             fast_inference=agent.fast_inference,
             double_q=agent.double_q,
+            rule_guidance=rule_guidance(agent),
             **replay,
             **common,
         )
@@ -91,6 +93,20 @@ def build_model(
         gamma=agent.gamma,
         policy_kwargs=policy_kwargs,
         **common,
+    )
+
+
+def rule_guidance(agent: AgentConfig) -> RuleGuidance | None:
+    """The rule-guided options of ``agent`` (None without a ``guide_rule``)."""
+    if agent.guide_rule == "none":
+        return None
+    return RuleGuidance(
+        warmup=agent.rule_warmup,
+        share=agent.rule_share,
+        share_decay=agent.rule_share_decay,
+        margin_loss_weight=agent.margin_loss_weight,
+        margin=agent.margin,
+        margin_anneal_episodes=agent.margin_anneal_episodes,
     )
 
 

@@ -41,6 +41,7 @@ from gantry_sb3.learning.rundir import (
 )
 from gantry_sb3.learning.vec_env import ViewVecEnv
 from gantry_sb3.wrappers import AgentView, GlobalView, SharedLine, run_threads
+from gantry_sb3.wrappers.decision import RuleAdvisor
 
 # Seeds of the validations during training: apart from `evaluate`'s (10,000 on), so the final
 # validation judges on episodes the selection never saw.
@@ -112,6 +113,11 @@ class Trainer:
             tensorboard_log=self.run_dir.tensorboard,
             **kw,
         )
+
+    def _rule(self) -> RuleAdvisor | None:
+        """The guide rule's advisor for the views of one line (None: no guide rule)."""
+        name = self.cfg.agent.guide_rule
+        return None if name == "none" else RuleAdvisor.named(name)
 
     def _line_seed(self) -> int:
         # A resumed run continues with fresh episode seeds, still fixed by the run's seed.
@@ -283,7 +289,7 @@ class Trainer:
     def _run_single_agent(self) -> EpisodeRecorder:
         """The single-agent reference: one model over the global view, γ per step as in the study."""
         cfg = self.cfg
-        view = GlobalView(cfg.line, cfg.env, seed=self._line_seed())
+        view = GlobalView(cfg.line, cfg.env, seed=self._line_seed(), rule=self._rule())
         env = _vec(view)
         model = self._model(0, env, duration_discount=False)
         recorder = self._recorder([model], view.n_loaders)
@@ -300,7 +306,8 @@ class Trainer:
         cfg = self.cfg
         n = len(cfg.line.loaders)
         shared = SharedLine(cfg.line, cfg.env, seed=self._line_seed())
-        views = [AgentView(shared, i) for i in range(n)]
+        rule = self._rule()  # one for the line: its reservations coordinate the loaders
+        views = [AgentView(shared, i, rule) for i in range(n)]
         envs = [_vec(v) for v in views]
         models = [self._model(i, envs[i]) for i in range(n)]
         self._share_epsilon(models)
@@ -353,7 +360,7 @@ class Trainer:
         n = len(cfg.line.loaders)
         # One line per agent: agent i's view, the other loaders played by the other models.
         lines = [SharedLine(cfg.line, cfg.env, seed=self._line_seed()) for _ in range(n)]
-        views = [AgentView(lines[i], i) for i in range(n)]
+        views = [AgentView(lines[i], i, self._rule()) for i in range(n)]
         envs = [_vec(v) for v in views]
         models = [self._model(i, envs[i]) for i in range(n)]
         self._share_epsilon(models, all_drive=True)
