@@ -596,3 +596,46 @@ def test_config_options_are_documented() -> None:
         "margin_anneal_episodes",
     ):
         assert fields[name].description, name
+
+
+# -- training runs -------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("sarl", [False, True])
+def test_guided_run_resumes_from_its_checkpoint(tmp_path: Path, sarl: bool) -> None:
+    from gantry_sb3.learning.models import load_model
+    from gantry_sb3.learning.rundir import RunDirectory
+    from gantry_sb3.learning.trainer import Trainer
+
+    agent = {
+        "learning_starts": 100,
+        "buffer_size": 5_000,
+        "epsilon_decay": 0.9,
+        "guide_rule": "heuristic",
+        "rule_share": 0.5,
+        "rule_share_decay": 0.9,
+        "margin_loss_weight": 1.0,
+    }
+    training = {"episodes": 2, "checkpoint_every": 1, "save_replay": True, "sarl": sarl}
+    cfg = load_run_config(
+        "exp2-restricted",
+        overrides={"env": {"episode_minutes": 2.0}, "agent": agent, "training": training},
+    )
+    run = RunDirectory(tmp_path / "run")
+    run.create()
+    Trainer(cfg, run).run()
+    first = load_model("dqn", run.model_path(0, "checkpoint"))
+    assert isinstance(first, MaskedDQN) and first.rule_guidance.share == 0.5
+    more = cfg.model_copy(update={"training": cfg.training.model_copy(update={"episodes": 4})})
+    Trainer(more, run, resume=True).run()
+    final = load_model("dqn", run.model_path(0, "final"))
+    assert isinstance(final, MaskedDQN)
+    assert final.rule_guidance == first.rule_guidance
+    # The rule's clock goes on from the checkpoint's. A model is saved at an episode's end
+    # before it counts that episode (SB3 calls back first), as for ε: +1 or +2 after 2 episodes.
+    assert first._training_episodes + 1 <= final._training_episodes <= first._training_episodes + 2
+    final.load_replay_buffer(run.replay_path(0))
+    buf = final.replay_buffer
+    demos = buf.demo_actions[: buf.pos, 0]
+    assert (demos >= 0).sum() > 100  # the warm-up's and the rule share's
+    np.testing.assert_array_equal(demos[demos >= 0], buf.actions[: buf.pos, 0, 0][demos >= 0])
