@@ -14,6 +14,12 @@ Local observation of loader i (the study's per-agent state), in this order:
     machine           one-hot empty, processing, finished (+ failed when failures are on)
     Conveyor_Out      nothing (it always accepts)
 
+On a line with two or more products the workpiece features carry the product, one-hot over
+``line.products`` (all zeros where there is no workpiece): after the own gripper
+``grip.product=<name>``, after Conveyor_In's availability its queue head's
+``Conveyor_In.product=<name>``, after each machine's state its workpiece's
+``<machine>.product=<name>``. The gripper's "next step" follows the product's route.
+
 Global observation (ablation; also the single-agent view's state): for every loader its
 position, gripper, current action, drive target and blocked flag (as above, positions over its
 own work area), then Conveyor_In's availability and every machine's state.
@@ -84,11 +90,15 @@ class _StationBlock:
             states.append("failed")
         last = line.n_stations - 1
         names = line.station_names
+        products = _product_names(line)
+        self.products: list[tuple[int, int]] = []  # (station, offset of its product one-hot)
         for s in stations:
             if s == 0:
                 self.ci_off = feats.add([f"{names[0]}.available"])
             elif s != last:
                 self.machines.append((s, feats.add([f"{names[s]}.{st}" for st in states])))
+            if products and s != last:
+                self.products.append((s, feats.add([f"{names[s]}.product={p}" for p in products])))
 
     def fill(self, line: LineBackend, buf: np.ndarray) -> None:
         if self.ci_off >= 0 and line.ci_count > 0:
@@ -96,6 +106,16 @@ class _StationBlock:
         machine = line.machine
         for s, off in self.machines:
             buf[off + machine[s]] = 1.0
+        for s, off in self.products:
+            p = line.product(s)
+            if p >= 0:
+                buf[off + p] = 1.0
+
+
+def _product_names(line: LineBackend) -> list[str]:
+    """The products a workpiece feature tells apart: none on a line with fewer than two."""
+    layout = line.layout
+    return list(layout.product_names) if layout.has_products and layout.n_products > 1 else []
 
 
 class _LoaderBlock:
@@ -119,9 +139,13 @@ class _LoaderBlock:
         area = range(self.lo, hi + 1)
         self.pos_off = feats.add([f"{prefix}pos={names[s]}" for s in area])
         self.grip_off = self.kind_off = self.target_off = -1
+        self.product_off = -1
         if gripper:
             grip = ["empty", *(f"step{k + 1}" for k in range(line.n_steps)), "finished"]
             self.grip_off = feats.add([f"{prefix}grip={g}" for g in grip]) + 1  # -1 = empty
+            products = _product_names(line)
+            if products:
+                self.product_off = feats.add([f"{prefix}grip.product={p}" for p in products])
         if action:
             self.kind_off = feats.add([f"{prefix}do={k}" for k in _KINDS]) + 1  # IDLE = -1
             self.target_off = feats.add([f"{prefix}target={names[s]}" for s in area])
@@ -132,6 +156,10 @@ class _LoaderBlock:
         buf[self.pos_off + line.loader_pos(j) - self.lo] = 1.0
         if self.grip_off >= 0:
             buf[self.grip_off + line.gripper(j)] = 1.0
+            if self.product_off >= 0:
+                p = line.gripper_product(j)
+                if p >= 0:
+                    buf[self.product_off + p] = 1.0
         if self.kind_off >= 0:
             kind = line.loader_kind(j)
             buf[self.kind_off + kind] = 1.0

@@ -10,12 +10,14 @@ area's stations, its neighbours' positions) and can be switched on or off
    3 load from a machine that has not finished (processing or failed)
    4 load at Conveyor_Out
    5 load a workpiece when every machine of its next step is occupied (the machines of that
-     step inside the work area; a step with none there is rule 12's business)
+     step inside the work area that take its product; a step with none there is rule 12's
+     business)
    6 unload with an empty gripper
    7 unload at Conveyor_In
    8 unload into an occupied machine
-   9 unload into a machine of the wrong step (also: an unfinished workpiece at Conveyor_Out; a
-     finished one there is the delivery and allowed)
+   9 unload into a machine of the wrong step, or one that does not take the workpiece's product
+     (also: an unfinished workpiece at Conveyor_Out; a finished one there is the delivery and
+     allowed)
   10 drive to the station where the loader already is
   11 drive to a station behind a neighbouring loader (loader 2 at Station_C bars loader 1
      from D, E, F): the neighbour would block the drive
@@ -25,6 +27,12 @@ area's stations, its neighbours' positions) and can be switched on or off
      head-on drive the line's deadlock rule always cuts short, so it can never succeed. A
      greedy policy that keeps choosing it holds both loaders forever (seen on the
      all-stations line, docs/results-budget0.3.md); switch it off for the study's rules
+
+On a line with products the rules follow each workpiece's route: its next step is the next
+one on its product's route, and the machines of that step are only those that accept the product
+(rules 5 and 12); an unload into a machine that does not accept the held product is rule 9's
+wrong step. At a station without a workpiece rule 5 does not apply and rule 12 only where no
+product could go on from there (rule 2 bars the load anyway).
 
 No rule concerns waiting, so wait stays allowed and the mask is never empty.
 
@@ -135,6 +143,35 @@ class ActionRules:
             else:
                 self._dests[s] = [d for d in line.step_stations[k] if lo <= d <= hi]
                 self._outside[s] = not self._dests[s]
+        # The same per product (index -1, the last row, where a station holds no workpiece:
+        # no destinations, outside only if it is for every product).
+        layout = line.layout
+        self._products = layout.has_products
+        self._accepts = layout.accepts
+        self._dests_by: list[list[list[int]]] = []
+        self._outside_by: list[list[bool]] = []
+        if self._products:
+            for p in range(layout.n_products):
+                dests: list[list[int]] = [[] for _ in range(n)]
+                outside = [False] * n
+                for s in range(lo, hi + 1):
+                    if s == self._last:
+                        continue
+                    k = layout.next_step[p][0 if s == 0 else steps[s] + 1]
+                    if k < 0:  # step of s not on p's route: p is never there
+                        continue
+                    if k == line.n_steps:
+                        outside[s] = hi != self._last
+                    else:
+                        takes = layout.accepts[p]
+                        dests[s] = [d for d in line.step_stations[k] if lo <= d <= hi and takes[d]]
+                        outside[s] = not dests[s]
+                self._dests_by.append(dests)
+                self._outside_by.append(outside)
+            self._dests_by.append([[] for _ in range(n)])
+            self._outside_by.append(
+                [all(self._outside_by[p][s] for p in range(layout.n_products)) for s in range(n)]
+            )
         self._area_machines = [s for s in range(max(lo, 1), min(hi, n - 2) + 1)]
         self._has_ci = lo == 0
         self.mask = np.ones(acts.n, dtype=bool)
@@ -185,11 +222,14 @@ class ActionRules:
                     if st == EMPTY
                     else on[LOAD_UNFINISHED_MACHINE] and st != FINISHED
                 )
-            if not bad and on[LOAD_NEXT_STEP_OCCUPIED]:
-                dests = self._dests[pos]
-                if dests:
-                    bad = all(machine[d] != EMPTY for d in dests)
-            bad = bad or (on[LOAD_NEXT_STEP_OUTSIDE_AREA] and self._outside[pos])
+            if self._products:
+                p = line.product(pos)
+                dests, outside = self._dests_by[p][pos], self._outside_by[p][pos]
+            else:
+                dests, outside = self._dests[pos], self._outside[pos]
+            if not bad and on[LOAD_NEXT_STEP_OCCUPIED] and dests:
+                bad = all(machine[d] != EMPTY for d in dests)
+            bad = bad or (on[LOAD_NEXT_STEP_OUTSIDE_AREA] and outside)
         if bad:
             m[acts.load] = False
         # unload
@@ -205,7 +245,13 @@ class ActionRules:
             bad = on[UNLOAD_WRONG_STEP] and g != line.n_steps
         else:
             bad = (on[UNLOAD_INTO_OCCUPIED] and machine[pos] != EMPTY) or (
-                on[UNLOAD_WRONG_STEP] and line.station_step[pos] != g
+                on[UNLOAD_WRONG_STEP]
+                and (
+                    line.station_step[pos] != g
+                    or (
+                        self._products and not self._accepts[line.gripper_product(self.loader)][pos]
+                    )
+                )
             )
         if bad:
             m[acts.unload] = False
@@ -279,10 +325,14 @@ class ActionRules:
             if pos == last:
                 hits.append(R.LOAD_AT_CONVEYOR_OUT)
             else:
-                dests = self._dests[pos]
+                if self._products:
+                    p = line.product(pos)
+                    dests, outside = self._dests_by[p][pos], self._outside_by[p][pos]
+                else:
+                    dests, outside = self._dests[pos], self._outside[pos]
                 if dests and all(line.machine[d] != EMPTY for d in dests):
                     hits.append(R.LOAD_NEXT_STEP_OCCUPIED)
-                if self._outside[pos]:
+                if outside:
                     hits.append(R.LOAD_NEXT_STEP_OUTSIDE_AREA)
         elif action == acts.unload:
             if g < 0:
@@ -292,7 +342,14 @@ class ActionRules:
             if is_machine and state != EMPTY:
                 hits.append(R.UNLOAD_INTO_OCCUPIED)
             wrong_out = pos == last and g != line.n_steps
-            wrong_machine = is_machine and line.station_step[pos] != g
+            wrong_machine = is_machine and (
+                line.station_step[pos] != g
+                or (
+                    g >= 0
+                    and self._products
+                    and not self._accepts[line.gripper_product(self.loader)][pos]
+                )
+            )
             if g >= 0 and (wrong_out or wrong_machine):
                 hits.append(R.UNLOAD_WRONG_STEP)
         on = self._on

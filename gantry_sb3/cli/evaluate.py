@@ -147,6 +147,14 @@ def evaluate_command(
     if planner is not None:
         out["rollout_throughput_per_hour"] = planner.throughput_per_hour.as_dict()
         out["percent_of_bound"]["rollout"] = of_bound(bound, planner.throughput_per_hour.mean)
+    if cfg.line.products:  # per product, only on lines with products
+        from gantry_sb3.sim.stats import by_product
+
+        names = cfg.line.product_names
+        runs = {"learned": learned, "fifo": fifo, "heuristic": heuristic}
+        if planner is not None:
+            runs["rollout"] = planner
+        out["products"] = {who: by_product(e.episodes, names) for who, e in runs.items()}
     saved = _save_evaluation(run, model.value, out) if run is not None else None
     if json_out:
         trace_path = str(trace) if trace is not None else None
@@ -184,6 +192,14 @@ def evaluate_command(
             f"rollout    {planner.throughput_per_hour}{of_bound_line(planner.throughput_per_hour)}"
         )
     typer.echo(f"random     {random.throughput_per_hour} (masked)")
+    for who, per_product in out.get("products", {}).items():
+        typer.echo(
+            f"{who:<10} "
+            + ", ".join(
+                f"{name} {f['throughput_per_hour']['mean']:.1f}/h"
+                for name, f in per_product.items()
+            )
+        )
     typer.echo(f"bound      {bound.per_hour:.1f} ({bound.binding})")
     if trace is not None:
         typer.echo(f"trace of the models' episode of seed {seed}: {trace}")

@@ -32,6 +32,12 @@ def generate_command(
         float | None,
         typer.Option(help="arrival rate / estimated capacity (default: drawn in 0.6-1.15)"),
     ] = None,
+    products: Annotated[
+        int, typer.Option(help="product types with their own routes (0: none, else 2-4)")
+    ] = 0,
+    kinematics: Annotated[
+        bool, typer.Option("--kinematics", help="accelerating drives (a motion model)")
+    ] = False,
     out: Annotated[
         Path | None, typer.Option("--out", "-o", help="write the config file here")
     ] = None,
@@ -61,6 +67,8 @@ def generate_command(
             overlap=overlap,
             drive_overhead=overhead,
             arrival_load=arrival_load,
+            products=products,
+            kinematics=kinematics,
         )
     except ValueError as exc:
         fail(str(exc))

@@ -91,7 +91,7 @@ def simulate_command(
     """Run a hand-written controller or the look-ahead planner on a line and report throughput."""
     from gantry_sb3.sim import make_line, run_episode
     from gantry_sb3.sim.bound import throughput_bound
-    from gantry_sb3.sim.stats import summarize
+    from gantry_sb3.sim.stats import by_product, summarize
 
     check_hours(hours)
     check_seed(seed)
@@ -122,6 +122,7 @@ def simulate_command(
         summarize([r.actions_per_hour[i] for r in results]).mean for i in range(line.n_loaders)
     ]
     bound = throughput_bound(cfg, hours * 3600.0)
+    products = by_product(results, cfg.product_names) if cfg.products else None
     if json_out:
         out = {
             "policy": policy.value,
@@ -144,6 +145,8 @@ def simulate_command(
         }
         if policy.value == "rollout":
             out.update(horizon=horizon, samples=samples)
+        if products is not None:  # only on lines with products: the others' output is unchanged
+            out["products"] = products
         typer.echo(json.dumps(out))
         return
     typer.echo(
@@ -151,7 +154,18 @@ def simulate_command(
     )
     typer.echo(f"throughput/h   {tput}  {of_bound_text(bound, tput.mean)}")
     typer.echo(f"finished parts {finished}")
+    for name, figures in (products or {}).items():
+        typer.echo(f"  {name}: {_per_hour_text(figures)}")
     for i, a in enumerate(per_loader):
         typer.echo(f"loader {i + 1}: {a:.0f} actions/h")
     if trace is not None:
         typer.echo(f"trace of the episode of seed {seed}: {trace}")
+
+
+def _per_hour_text(figures: dict) -> str:
+    """One product's throughput/h (mean ± CI) and mean arrivals, for the text report."""
+    tput = figures["throughput_per_hour"]
+    return (
+        f"{tput['mean']:.1f} ± {tput['ci95']:.1f}/h "
+        f"({figures['finished']['mean']:.1f} finished of {figures['arrived']:.1f} arrived)"
+    )

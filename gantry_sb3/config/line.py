@@ -10,10 +10,24 @@ forever). The durations of a loader's actions (load, unload, travel segments, a 
 thousand times per simulated second, so every episode ends after a bounded number of decisions
 (a ``wait_timeout`` of 1e-9 s let FIFO take 2 million decisions to advance 0.002 s). Nothing
 on a gantry line happens in less than a millisecond.
+
+Two optional parts describe a line closer to a factory's (issue 16):
+
+* **Products** (``products``, ``product_sequence``, ``accepts``): product types, each with its
+  route (the work steps it visits, in order; it may skip steps) and processing times; Conveyor_In
+  releases them by a seeded mix of shares or in a fixed cyclic order; machines may be dedicated
+  to some products. Without ``products`` every workpiece is the one implicit product that visits
+  every step, as in the study.
+* **Kinematics** (``kinematics``): station positions in metres and the drives' maximum speed,
+  acceleration and deceleration; a drive from rest to rest then follows the trapezoidal (or, if
+  too short to reach full speed, the triangular) velocity profile, :meth:`KinematicsConfig.drive_time`.
+  Without it a drive takes the sum of its segment times (``travel_times``).
 """
 
 from __future__ import annotations
 
+import math
+from itertools import pairwise
 from typing import Annotated, Literal
 
 from pydantic import (
@@ -63,6 +77,85 @@ class FailureConfig(_Strict):
     erlang_k: PositiveInt = 2
 
 
+class ProductConfig(_Strict):
+    """A product type: the work steps it visits, in order, and its processing time at each."""
+
+    name: str = Field(min_length=1, pattern=r"^[A-Za-z0-9_.+-]+$")
+    route: list[PositiveInt] | None = Field(
+        default=None,
+        min_length=1,
+        description="work steps (1-based) the product visits, in increasing order; default every step",
+    )
+    processing_times: PositiveFloat | list[PositiveFloat] | None = Field(
+        default=None,
+        description="processing time per visited step (or one for all); default the line's",
+    )
+    share: float | None = Field(
+        default=None,
+        gt=0.0,
+        le=1.0,
+        description="its share of the seeded mix at Conveyor_In; default equal shares",
+    )
+
+
+class KinematicsConfig(_Strict):
+    """A motion model: every drive, from rest to rest, follows a trapezoidal velocity profile.
+
+    Accelerate at ``acceleration`` to ``max_speed``, cruise, brake at ``deceleration``; a drive
+    too short to reach full speed is triangular (its peak speed is where the two ramps meet).
+    A drive that stops on the way (in front of a neighbour) ends one profile there and starts
+    another, so it pays the stop.
+    """
+
+    positions: list[NonNegativeFloat] | None = Field(
+        default=None,
+        description="each station's position in metres from Conveyor_In (increasing); default: "
+        "the segment times at max_speed (so only the ramps add time)",
+    )
+    max_speed: PositiveFloat = Field(description="m/s")
+    acceleration: PositiveFloat = Field(description="m/s^2")
+    deceleration: PositiveFloat | None = Field(
+        default=None, description="m/s^2; default the acceleration"
+    )
+
+    @property
+    def braking(self) -> float:
+        return self.acceleration if self.deceleration is None else self.deceleration
+
+    def drive_time(self, distance: float) -> float:
+        """Seconds of a drive from rest to rest over ``distance`` metres."""
+        if distance <= 0.0:
+            return 0.0
+        v, a, b = self.max_speed, self.acceleration, self.braking
+        if distance >= v * v / (2.0 * a) + v * v / (2.0 * b):  # trapezoidal: reaches v
+            return distance / v + v / (2.0 * a) + v / (2.0 * b)
+        return math.sqrt(2.0 * distance * (a + b) / (a * b))  # triangular
+
+    def passing_time(self, distance: float, travelled: float) -> float:
+        """Seconds after the start of a rest-to-rest drive over ``distance`` metres at which it
+        has covered ``travelled`` metres (0 <= travelled <= distance)."""
+        if travelled <= 0.0:
+            return 0.0
+        total = self.drive_time(distance)
+        if travelled >= distance:
+            return total
+        v, a, b = self.max_speed, self.acceleration, self.braking
+        up, down = v * v / (2.0 * a), v * v / (2.0 * b)
+        if distance >= up + down:
+            peak, end_up, start_down = v, up, distance - down
+        else:
+            peak = math.sqrt(2.0 * distance * a * b / (a + b))
+            end_up = start_down = peak * peak / (2.0 * a)
+        if travelled <= end_up:
+            return math.sqrt(2.0 * travelled / a)
+        if travelled <= start_down:
+            return peak / a + (travelled - end_up) / peak
+        return total - math.sqrt(2.0 * (distance - travelled) / b)
+
+
+DEFAULT_PRODUCT = "workpiece"  # the one product of a line without ``products``
+
+
 class LoaderConfig(_Strict):
     """One I-loader: its work area (first and last station, inclusive) and start station."""
 
@@ -108,6 +201,24 @@ class LineConfig(_Strict):
         default=1.0,
         description="duration of actions that would otherwise take no time "
         "(drive to the own station, a drive that cannot move at all)",
+    )
+    products: list[ProductConfig] = Field(
+        default_factory=list,
+        description="product types with their routes; default one product visiting every step",
+    )
+    product_sequence: list[str] | None = Field(
+        default=None,
+        min_length=1,
+        description="Conveyor_In releases the products in this cyclic order (names) instead "
+        "of a seeded mix by share",
+    )
+    accepts: dict[str, list[str]] = Field(
+        default_factory=dict,
+        description="machine (station name) -> the products it takes; default every product",
+    )
+    kinematics: KinematicsConfig | None = Field(
+        default=None,
+        description="drives accelerate and brake (trapezoidal profile); default segment times",
     )
 
     # ---- derived layout -------------------------------------------------------------------
@@ -157,6 +268,80 @@ class LineConfig(_Strict):
     def station_index(self, name: str) -> int:
         return self.station_names.index(name)
 
+    # ---- derived products and motion ------------------------------------------------------
+    @property
+    def product_names(self) -> list[str]:
+        return [p.name for p in self.products] or [DEFAULT_PRODUCT]
+
+    @property
+    def product_routes(self) -> list[list[int]]:
+        """Each product's work steps (0-based), in the order it visits them."""
+        every = list(range(self.steps))
+        return [[k - 1 for k in p.route] if p.route else every for p in self.products] or [every]
+
+    @property
+    def product_processing_times(self) -> list[list[float]]:
+        """Per product, its processing time at each work step (0.0 where its route does not go)."""
+        line = self.step_processing_times
+        if not self.products:
+            return [line]
+        out = []
+        for p, route in zip(self.products, self.product_routes, strict=True):
+            times = [0.0] * self.steps
+            given = p.processing_times
+            for j, k in enumerate(route):
+                if given is None:
+                    times[k] = line[k]
+                elif isinstance(given, list):
+                    times[k] = float(given[j])
+                else:
+                    times[k] = float(given)
+            out.append(times)
+        return out
+
+    @property
+    def product_shares(self) -> list[float] | None:
+        """Shares of the seeded mix (equal unless given); None with a ``product_sequence``."""
+        if self.product_sequence is not None:
+            return None
+        if not self.products or all(p.share is None for p in self.products):
+            n = max(1, len(self.products))
+            return [1.0 / n] * n
+        return [float(p.share or 0.0) for p in self.products]
+
+    @property
+    def product_cycle(self) -> list[int] | None:
+        """The cyclic release order as product indices, or None (a seeded mix)."""
+        if self.product_sequence is None:
+            return None
+        index = {name: j for j, name in enumerate(self.product_names)}
+        return [index[name] for name in self.product_sequence]
+
+    @property
+    def product_accepts(self) -> list[list[bool]]:
+        """``[p][s]``: whether station s takes product p (the conveyors take every product)."""
+        names = self.station_names
+        products = self.product_names
+        out = [[True] * len(names) for _ in products]
+        for station, allowed in self.accepts.items():
+            s = names.index(station)
+            for j, name in enumerate(products):
+                out[j][s] = name in allowed
+        return out
+
+    @property
+    def positions_m(self) -> list[float] | None:
+        """Station positions in metres under the motion model; None without kinematics."""
+        kin = self.kinematics
+        if kin is None:
+            return None
+        if kin.positions is not None:
+            return [float(x) for x in kin.positions]
+        out = [0.0]
+        for t in self.segment_times:
+            out.append(out[-1] + t * kin.max_speed)
+        return out
+
     # ---- validation -----------------------------------------------------------------------
     @field_validator("arrival_interval")
     @classmethod
@@ -183,6 +368,8 @@ class LineConfig(_Strict):
             )
         if self.processing_spread >= min(self.step_processing_times):
             raise ValueError("processing_spread must be smaller than every processing time")
+        if self.kinematics is not None:
+            self._check_kinematics()
         n_loaders = len(self.loaders)
         if n_loaders == 0:
             raise ValueError("loaders: at least one loader is needed")
@@ -246,6 +433,138 @@ class LineConfig(_Strict):
                 )
         return self
 
+    def _check_kinematics(self) -> None:
+        kin = self.kinematics
+        assert kin is not None
+        names = self.station_names
+        if kin.positions is not None:
+            if self.travel_times is not None:
+                raise ValueError(
+                    "kinematics.positions: give station positions or travel_times, not both "
+                    "(without positions they are the travel times at max_speed)"
+                )
+            if len(kin.positions) != len(names):
+                raise ValueError(
+                    f"kinematics.positions: {len(kin.positions)} positions given, the line has "
+                    f"{len(names)} stations"
+                )
+        x = self.positions_m
+        assert x is not None
+        for s in range(1, len(x)):
+            if not x[s] > x[s - 1]:
+                raise ValueError(
+                    f"kinematics.positions: {names[s]} at {x[s]:g} m is not right of "
+                    f"{names[s - 1]} at {x[s - 1]:g} m (positions must increase)"
+                )
+            if kin.drive_time(x[s] - x[s - 1]) < MIN_ACTION_SECONDS:
+                raise ValueError(
+                    f"kinematics: the drive {names[s - 1]} -> {names[s]} takes less than "
+                    f"{MIN_ACTION_SECONDS:g} s"
+                )
+
+    @model_validator(mode="after")
+    def _check_products(self) -> LineConfig:
+        """Products, their release and the machines' dedication; errors name the field."""
+        products = self.products
+        if not products:
+            for name, given in (("product_sequence", self.product_sequence is not None),
+                                ("accepts", bool(self.accepts))):  # fmt: skip
+                if given:
+                    raise ValueError(f"{name}: needs line.products (the product types)")
+            return self
+        names = [p.name for p in products]
+        for j, name in enumerate(names):
+            if name in names[:j]:
+                raise ValueError(f"products.{j}.name: duplicate product name {name!r}")
+        K = self.steps
+        for j, p in enumerate(products):
+            route = p.route or list(range(1, K + 1))
+            for k in route:
+                if k > K:
+                    raise ValueError(
+                        f"products.{j}.route: unknown step {k} (the line has steps 1-{K})"
+                    )
+            for a, b in pairwise(route):
+                if b <= a:
+                    raise ValueError(
+                        f"products.{j}.route: steps must increase along the line, got {route} "
+                        "(a product may skip steps, not go back)"
+                    )
+            if isinstance(p.processing_times, list) and len(p.processing_times) != len(route):
+                raise ValueError(
+                    f"products.{j}.processing_times: {len(p.processing_times)} entries for a "
+                    f"route of {len(route)} steps"
+                )
+        spread = self.processing_spread
+        for j, times in enumerate(self.product_processing_times):
+            if spread > 0 and any(0.0 < t <= spread for t in times):
+                raise ValueError(
+                    f"products.{j}.processing_times: processing_spread must be smaller than "
+                    "every processing time"
+                )
+        if self.product_sequence is not None:
+            for j, p in enumerate(products):
+                if p.share is not None:
+                    raise ValueError(
+                        f"products.{j}.share: give shares or a product_sequence, not both"
+                    )
+            for name in self.product_sequence:
+                if name not in names:
+                    raise ValueError(
+                        f"product_sequence: unknown product {name!r} (products: {', '.join(names)})"
+                    )
+            for name in names:
+                if name not in self.product_sequence:
+                    raise ValueError(f"product_sequence: product {name} never comes")
+        else:
+            given = [p.share is not None for p in products]
+            if any(given) and not all(given):
+                j = given.index(False)
+                raise ValueError(
+                    f"products.{j}.share: give every product's share, or none (equal shares)"
+                )
+            if all(given):
+                total = sum(float(p.share or 0.0) for p in products)
+                if abs(total - 1.0) > 1e-6:
+                    raise ValueError(f"products: shares sum to {total:g}, they must sum to 1")
+        stations = self.station_names
+        steps = self.station_steps
+        for station, allowed in self.accepts.items():
+            if station not in stations:
+                raise ValueError(f"accepts: unknown station {station!r}")
+            if steps[stations.index(station)] < 0:
+                raise ValueError(f"accepts: {station} is a conveyor, not a machine")
+            for name in allowed:
+                if name not in names:
+                    raise ValueError(
+                        f"accepts.{station}: unknown product {name!r} (products: {', '.join(names)})"
+                    )
+        accepts = self.product_accepts
+        areas = self.areas
+        last = len(stations) - 1
+        for j, (p, route) in enumerate(zip(products, self.product_routes, strict=True)):
+            layers = [[0]]
+            for k in route:
+                takers = [s for s in range(len(steps)) if steps[s] == k and accepts[j][s]]
+                if not takers:
+                    raise ValueError(
+                        f"accepts: no machine of step {k + 1} accepts {p.name}, whose route "
+                        "visits it"
+                    )
+                layers.append(takers)
+            layers.append([last])
+            for here, there in pairwise(layers):
+                if not any(
+                    lo <= a <= hi and lo <= b <= hi for lo, hi in areas for a in here for b in there
+                ):
+                    raise ValueError(
+                        f"products.{j}.route: no loader can carry {p.name} from "
+                        f"{_stage_name(stations, steps, here[0])} to "
+                        f"{_stage_name(stations, steps, there[0])} (no work area holds a station "
+                        "of both that takes it)"
+                    )
+        return self
+
     @property
     def areas(self) -> list[tuple[int, int]]:
         index = {name: i for i, name in enumerate(self.station_names)}
@@ -262,3 +581,8 @@ class LineConfig(_Strict):
             else:
                 starts.append(max(lo, starts[-1] + 1) if starts else lo)
         return starts
+
+
+def _stage_name(stations: list[str], steps: list[int], s: int) -> str:
+    """``Conveyor_In``, ``step 2``, ``Conveyor_Out``: where a product is on its route."""
+    return f"step {steps[s] + 1}" if steps[s] >= 0 else stations[s]

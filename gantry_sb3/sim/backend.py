@@ -140,10 +140,22 @@ class LineStats:
     invalid: list[int]
     blocked_time: list[float]
     deliveries: list[float] = field(default_factory=list)
+    # Per product (in the order of ``LineLayout.product_names``): one entry (the totals) on a
+    # line without products, empty from a backend that does not count them. A breakdown of the
+    # totals, so left out of ``==`` (a summary rebuilt from a trace, which has no products,
+    # equals the line's own).
+    arrived_by_product: list[int] = field(default_factory=list, compare=False)
+    finished_by_product: list[int] = field(default_factory=list, compare=False)
+    destroyed_by_product: list[int] = field(default_factory=list, compare=False)
 
     @property
     def throughput_per_hour(self) -> float:
         return self.finished * 3600.0 / self.sim_time if self.sim_time > 0 else 0.0
+
+    @property
+    def throughput_per_hour_by_product(self) -> list[float]:
+        scale = 3600.0 / self.sim_time if self.sim_time > 0 else 0.0
+        return [f * scale for f in self.finished_by_product]
 
     @property
     def actions_per_hour(self) -> list[float]:
@@ -176,10 +188,61 @@ class LineLayout:
         self.position: list[float] = [0.0]
         for t in config.segment_times:
             self.position.append(self.position[-1] + t)
+        # Products: routes and dedicated machines. A line without ``products`` has one product
+        # that visits every step and every machine takes; the layers above use the product
+        # tables only where ``has_products``, so a backend without products needs none of it.
+        self.has_products: bool = bool(config.products)
+        self.product_names: list[str] = config.product_names
+        self.n_products = len(self.product_names)
+        self.routes: list[list[int]] = config.product_routes  # work steps, 0-based, in order
+        # next_step[p][k + 1]: the step product p visits after step k (k = -1: Conveyor_In);
+        # ``n_steps`` once its route is done, -1 where step k is not on its route.
+        self.next_step: list[list[int]] = []
+        for route in self.routes:
+            row = [-1] * (self.n_steps + 1)
+            for k, nxt in zip([-1, *route], [*route, self.n_steps], strict=True):
+                row[k + 1] = nxt
+            self.next_step.append(row)
+        self.accepts: list[list[bool]] = config.product_accepts  # [p][station]
+        # Motion: station positions in metres and the velocity profile, or segment times.
+        self.kinematics = config.kinematics
+        self.positions_m: list[float] | None = config.positions_m
+        # Rest-to-rest drive time between any two stations; the segment model's differences
+        # are the same floats as ``abs(position[b] - position[a])``.
+        self.travel: list[list[float]] = [[self._drive(a, b) for b in range(n)] for a in range(n)]
+        self._legs: list[list[list[float] | None]] = [[None] * n for _ in range(n)]
+
+    def _drive(self, a: int, b: int) -> float:
+        if self.kinematics is None:
+            return abs(self.position[b] - self.position[a])
+        x = self.positions_m
+        assert x is not None
+        return self.kinematics.drive_time(abs(x[b] - x[a]))
 
     def travel_time(self, a: int, b: int) -> float:
-        """Driving time between stations a and b, without the drive overhead."""
-        return abs(self.position[b] - self.position[a])
+        """Driving time between stations a and b (from rest to rest), without the drive overhead."""
+        return self.travel[a][b]
+
+    def leg(self, a: int, b: int) -> list[float]:
+        """When a drive from rest at a to rest at b passes each station, in seconds after it
+        departs (``leg(a, b)[b]`` is its length); entries of stations outside a..b unused.
+
+        Segment times: the travel time to the station. Kinematics: the time along the drive's
+        velocity profile, so a loader that stops on the way starts a new profile there.
+        Computed once per pair, on first use.
+        """
+        leg = self._legs[a][b]
+        if leg is None:
+            if self.kinematics is None:
+                base = self.position[a]
+                leg = [abs(x - base) for x in self.position]
+            else:
+                x = self.positions_m
+                assert x is not None
+                dist = abs(x[b] - x[a])
+                leg = [self.kinematics.passing_time(dist, min(abs(xs - x[a]), dist)) for xs in x]
+            self._legs[a][b] = leg
+        return leg
 
 
 class LineBackend(Protocol):
@@ -253,8 +316,22 @@ class LineBackend(Protocol):
         ...
 
     def gripper(self, i: int) -> int:
-        """Next work step of the held workpiece; ``n_steps`` = finished; -1 empty."""
+        """Next work step of the held workpiece on its product's route; ``n_steps`` = its route
+        is done (for Conveyor_Out); -1 empty."""
         ...
+
+    def product(self, station: int) -> int:
+        """Product (index into ``layout.product_names``) of the workpiece at a station
+        (Conveyor_In: the head of its queue), -1 where there is none.
+
+        Read only on lines with products (``layout.has_products``). This default, for a backend
+        without products (it subclasses the protocol), says 0: the one product.
+        """
+        return 0
+
+    def gripper_product(self, i: int) -> int:
+        """Product of the workpiece in loader i's gripper, -1 if empty (see :meth:`product`)."""
+        return 0
 
     def occupied(self, i: int) -> tuple[int, int]:
         """Stations loader i occupies or will pass until its current motion stops."""

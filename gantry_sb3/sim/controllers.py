@@ -36,18 +36,43 @@ class FifoController:
         makes room when it stands between a neighbour and a job only that neighbour can carry
         out (a finished workpiece whose next transfer lies outside its own area): without this,
         two idle loaders on a line whose areas share machines can wait for each other forever.
+      * On a line with products, a workpiece's next step is the next one on its product's route
+        and its destinations are the machines of that step that accept the product.
     """
 
     def __init__(self) -> None:
         self._src: list[int] = []
         self._dst: list[int] = []
+        self._products = False
+        self._next_step: list[list[int]] = []
+        self._accepts: list[list[bool]] = []
+        self._takers: list[list[list[int]]] = []
 
     def reset(self, line: LineBackend) -> None:
         self._src = [-1] * line.n_loaders
         self._dst = [-1] * line.n_loaders
+        layout = line.layout
+        self._products = layout.has_products
+        self._next_step = layout.next_step
+        self._accepts = layout.accepts
+        # The machines of each step that take each product (every machine without products).
+        self._takers = [
+            [[s for s in stations if takes[s]] for stations in line.step_stations]
+            for takes in layout.accepts
+        ]
 
-    def _free_destination(self, line: LineBackend, i: int, step: int, pos: int) -> int:
-        """Nearest free, unreserved destination for a workpiece whose next step is ``step``."""
+    def _next(self, line: LineBackend, s: int) -> tuple[int, int]:
+        """(next step, product) of the workpiece at station s (Conveyor_In: its queue's head)."""
+        if self._products:
+            p = line.product(s)
+            return self._next_step[p][line.station_step[s] + 1 if s else 0], p
+        return (line.station_step[s] + 1 if s else 0), 0
+
+    def _free_destination(
+        self, line: LineBackend, i: int, step: int, pos: int, product: int = 0
+    ) -> int:
+        """Nearest free, unreserved destination for a workpiece of ``product`` whose next step
+        is ``step``."""
         lo, hi = line.areas[i]
         last = line.n_stations - 1
         if step == line.n_steps:
@@ -55,7 +80,7 @@ class FifoController:
         best, best_d = -1, math.inf
         reserved = self._dst
         machine = line.machine
-        for s in line.step_stations[step]:
+        for s in self._takers[product][step]:
             if lo <= s <= hi and machine[s] == EMPTY and s not in reserved:
                 d = line.travel_time(pos, s)
                 if d < best_d:
@@ -76,13 +101,18 @@ class FifoController:
         if g >= 0:
             self._src[i] = -1
             dst = self._dst[i]
+            p = line.gripper_product(i) if self._products else 0
             ok = dst >= 0 and (
                 (g == line.n_steps and dst == line.n_stations - 1)
-                or (line.station_step[dst] == g and line.machine[dst] == EMPTY)
+                or (
+                    line.station_step[dst] == g
+                    and line.machine[dst] == EMPTY
+                    and self._accepts[p][dst]
+                )
             )
             if not ok:
                 self._dst[i] = -1
-                dst = self._free_destination(line, i, g, pos)
+                dst = self._free_destination(line, i, g, pos, p)
                 if dst < 0:
                     return self._idle(line, i, pos)
                 self._dst[i] = dst
@@ -119,8 +149,8 @@ class FifoController:
                     continue  # the neighbour reaches s without passing loader i
                 if not self._loadable(line, s) or self._can_serve(line, i, s):
                     continue
-                nxt = 0 if s == 0 else line.station_step[s] + 1
-                if self._free_destination(line, j, nxt, s) < 0:
+                nxt, p = self._next(line, s)
+                if self._free_destination(line, j, nxt, s, p) < 0:
                     continue
                 away = min(s - 1, pos - 1) if side < 0 else max(s + 1, pos + 1)
                 if lo <= away <= hi:
@@ -129,8 +159,8 @@ class FifoController:
 
     def _can_serve(self, line: LineBackend, i: int, s: int) -> bool:
         """Whether loader i could carry the workpiece at station s on (source and a destination)."""
-        nxt = 0 if s == 0 else line.station_step[s] + 1
-        return self._free_destination(line, i, nxt, s) >= 0
+        nxt, p = self._next(line, s)
+        return self._free_destination(line, i, nxt, s, p) >= 0
 
     @staticmethod
     def _give_way(line: LineBackend, i: int, pos: int) -> int:
@@ -171,15 +201,18 @@ class FifoController:
         best = best_dst = -1
         best_t = math.inf
         if lo == 0 and line.ci_count > 0 and 0 not in others:
-            dst = self._free_destination(line, i, 0, 0)
+            nxt, p = self._next(line, 0)
+            dst = self._free_destination(line, i, nxt, 0, p)
             if dst >= 0:
                 best, best_dst, best_t = 0, dst, ready[0]
         machine = line.machine
         step = line.station_step
+        products = self._products
         for s in range(max(lo, 1), min(hi, line.n_stations - 2) + 1):
             # A job no older than the best so far cannot win: its destination is not needed.
             if machine[s] == FINISHED and ready[s] < best_t and s not in others:
-                dst = self._free_destination(line, i, step[s] + 1, s)
+                nxt, p = self._next(line, s) if products else (step[s] + 1, 0)
+                dst = self._free_destination(line, i, nxt, s, p)
                 if dst >= 0:
                     best, best_dst, best_t = s, dst, ready[s]
         return best, best_dst
@@ -223,8 +256,8 @@ class HeuristicController(FifoController):
         for s in range(max(lo, 1), min(hi, line.n_stations - 2) + 1):
             if line.machine[s] != PROCESSING or s in others:
                 continue
-            nxt = line.station_step[s] + 1
-            if self._free_destination(line, i, nxt, s) < 0 and nxt != line.n_steps:
+            nxt, p = self._next(line, s)
+            if self._free_destination(line, i, nxt, s, p) < 0 and nxt != line.n_steps:
                 continue
             if line.expected_finish[s] < best_t:
                 best, best_t = s, line.expected_finish[s]

@@ -19,6 +19,11 @@ What is drawn (ranges in :data:`RANGES`):
   * The arrival interval is set from a rough capacity estimate of the line (machines and
     loaders) times an arrival load in [0.6, 1.15]: the line is neither starved absurdly nor
     flooded. ``arrival_load=3`` floods it on purpose (arrivals three times faster).
+  * Optionally (off by default, so the family is unchanged): ``products=N`` product types
+    with routes that skip steps a loader can carry past, their own processing times, a seeded
+    mix or a cyclic release, and some steps' machines dedicated to some products;
+    ``kinematics=True`` a motion model (positions from the segment times, speed and ramps
+    drawn). Both come from a stream of their own, so the rest of the line is the same.
 
 Only the simulator's config and numpy are used here (no Gymnasium, no SB3).
 """
@@ -30,8 +35,16 @@ from itertools import combinations, pairwise
 from typing import Any
 
 import numpy as np
+from pydantic import ValidationError
 
-from gantry_sb3.config.line import FailureConfig, LineConfig, LoaderConfig, station_letter
+from gantry_sb3.config.line import (
+    FailureConfig,
+    KinematicsConfig,
+    LineConfig,
+    LoaderConfig,
+    ProductConfig,
+    station_letter,
+)
 
 MAX_LOADERS = 4
 STEP_RANGE = (2, 5)
@@ -95,14 +108,20 @@ def generate_line(
     overlap: bool | None = None,
     drive_overhead: bool | None = None,
     arrival_load: float | None = None,
+    products: int = 0,
+    kinematics: bool = False,
 ) -> LineConfig:
     """One valid line config drawn from ``seed``; keyword options pin features.
 
     ``stochastic`` pins both arrivals and processing (the two specific options override it);
     ``overlap`` False means disjoint work areas (see the module docstring); ``arrival_load`` is
-    the arrival rate over the estimated capacity (above 1 floods the line). Raises ValueError
-    for options no line can satisfy (e.g. 4 loaders on 2 steps: a loader needs a transfer).
+    the arrival rate over the estimated capacity (above 1 floods the line); ``products`` the
+    number of product types (0: none, else 2-4); ``kinematics`` accelerating drives. Raises
+    ValueError for options no line can satisfy (e.g. 4 loaders on 2 steps: a loader needs a
+    transfer).
     """
+    if products and not 2 <= products <= 4:
+        raise ValueError(f"products must be 0 or 2..4, got {products}")
     rng = np.random.default_rng(_check_seed(seed))
 
     # ---- shape: steps, machines, loaders -------------------------------------------------
@@ -219,7 +238,7 @@ def generate_line(
     )
     capacity_in = int(rng.integers(2, 9))
 
-    return LineConfig(
+    line = LineConfig(
         steps=n_steps,
         machines_per_step=m_per_step,
         travel_times=travel,
@@ -233,6 +252,92 @@ def generate_line(
         failures=failure,
         loaders=[LoaderConfig(area=(names[lo], names[hi])) for lo, hi in areas],
     )
+    if not (products or kinematics):
+        return line
+    extra = np.random.default_rng(np.random.SeedSequence([seed, 16]))
+    update: dict[str, Any] = {}
+    if kinematics:
+        update["kinematics"] = KinematicsConfig(
+            max_speed=round(float(extra.uniform(0.5, 2.0)), 2),
+            acceleration=round(float(extra.uniform(0.5, 3.0)), 2),
+            deceleration=round(float(extra.uniform(0.5, 3.0)), 2),
+        )
+    if products:
+        update.update(_products(extra, line, products))
+    return _validated(line, update)
+
+
+def _products(rng: np.random.Generator, line: LineConfig, n: int) -> dict[str, Any]:
+    """Product types for ``line``: routes, times, release and dedicated machines (see above)."""
+    K = line.steps
+    areas = line.areas
+    steps = line.station_steps
+    last = len(steps) - 1
+    stations = {k: [s for s in range(len(steps)) if steps[s] == k] for k in range(K)}
+
+    def carriable(route: list[int]) -> bool:
+        stages = [[0], *(stations[k] for k in route), [last]]
+        return all(
+            any(lo <= a <= hi and lo <= b <= hi for lo, hi in areas for a in x for b in y)
+            for x, y in pairwise(stages)
+        )
+
+    products = []
+    for j in range(n):
+        route = list(range(K))
+        for k in [int(k) for k in rng.permutation(K)]:
+            trial = [r for r in route if r != k]
+            if trial and rng.random() < 0.35 and carriable(trial):
+                route = trial
+        times = [
+            round(line.step_processing_times[k] * float(rng.uniform(0.7, 1.3)), 1) for k in route
+        ]
+        products.append(
+            {"name": f"P{j + 1}", "route": [k + 1 for k in route], "processing_times": times}
+        )
+    out: dict[str, Any] = {}
+    if rng.random() < 0.5:
+        length = int(rng.integers(n, n + 4))
+        sequence = [*range(n), *(int(p) for p in rng.integers(0, n, length - n))]
+        out["product_sequence"] = [f"P{p + 1}" for p in rng.permutation(sequence)]
+    else:
+        raw = rng.dirichlet(np.ones(n)) * 0.8 + 0.2 / n  # no product too rare
+        shares = [round(float(x), 2) for x in raw[:-1]]
+        shares.append(round(1.0 - sum(shares), 2))
+        for p, share in zip(products, shares, strict=True):
+            p["share"] = share
+    accepts: dict[str, list[str]] = {}
+    names = line.station_names
+    for k in range(K):
+        visitors = [p["name"] for p in products if k + 1 in p["route"]]
+        machines = stations[k]
+        if len(machines) < 2 or len(visitors) < 2 or rng.random() >= 0.4:
+            continue
+        # Each visitor gets one machine of its own at least; the others take a random subset.
+        order = [int(x) for x in rng.permutation(len(machines))]
+        for v, name in enumerate(visitors):
+            accepts.setdefault(names[machines[order[v % len(machines)]]], []).append(name)
+        for s in machines:
+            allowed = accepts.setdefault(names[s], [])
+            for name in visitors:
+                if name not in allowed and rng.random() < 0.4:
+                    allowed.append(name)
+    out["products"] = [ProductConfig(**p) for p in products]
+    if accepts:
+        out["accepts"] = accepts
+    return out
+
+
+def _validated(line: LineConfig, update: dict[str, Any]) -> LineConfig:
+    """``line`` with the drawn extras; dedicated machines that would strand a route are dropped."""
+    data = {**line.model_dump(), **update}
+    try:
+        return LineConfig.model_validate(data)
+    except ValidationError:
+        if "accepts" not in data:
+            raise
+        data.pop("accepts")
+        return LineConfig.model_validate(data)
 
 
 def _transfer_cuts(
@@ -389,6 +494,12 @@ def describe(config: LineConfig) -> str:
     parts.append("failures" if config.failures.enabled else "no failures")
     if config.drive_overhead > 0:
         parts.append(f"drive overhead {config.drive_overhead:g} s")
+    if config.products:
+        release = "cyclic" if config.product_sequence is not None else "mixed"
+        dedicated = ", dedicated machines" if config.accepts else ""
+        parts.append(f"{len(config.products)} products ({release}{dedicated})")
+    if config.kinematics is not None:
+        parts.append("accelerating drives")
     return ", ".join(parts)
 
 
@@ -398,6 +509,10 @@ def line_file_mapping(config: LineConfig, description: str = "") -> dict[str, An
     line["loaders"] = [
         {k: v for k, v in ld.items() if v is not None} for ld in line["loaders"]
     ]  # an unset start means "first free station of the area"
+    for key, unset in (("products", []), ("product_sequence", None), ("accepts", {}),
+                       ("kinematics", None)):  # fmt: skip
+        if line.get(key) == unset:
+            del line[key]  # not part of the line: its file stays as it was without them
     out: dict[str, Any] = {}
     if description:
         out["description"] = description

@@ -27,6 +27,17 @@ Waits:
   released) strictly after the wait began, or at ``wait_timeout``. In ``wait_wakes_on='area'``
   mode only changes inside the own work area count. Since every action so takes positive
   simulated time, an episode always reaches its end.
+Products (``line.products``):
+  Conveyor_In releases each arrival as one product, by a seeded mix of the shares (a random
+  stream of its own) or in the fixed cyclic order. A loaded workpiece's next step (``gripper``)
+  follows its product's route; an unload is valid only into an empty machine of that step that
+  accepts the product (``line.accepts``). Without products every workpiece is the one product
+  that visits every step, as in the study.
+Motion:
+  A drive from rest to rest over stations a..b takes the sum of the segment times, or under
+  ``line.kinematics`` the time of its velocity profile (:meth:`LineLayout.leg`), and passes the
+  stations between at the profile's times. A drive planned up to a neighbour ends at rest there:
+  going on starts a new profile, so a drive that stops on the way pays the stop.
 Requests at one instant:
   All events at time t are processed before any request at t is served; requests are then served
   left to right, each decision applied before the next request is issued.
@@ -41,6 +52,7 @@ from __future__ import annotations
 
 import heapq
 import math
+from bisect import bisect_right
 from collections import deque
 from collections.abc import Callable
 from typing import TYPE_CHECKING
@@ -80,7 +92,8 @@ _tuple_new = tuple.__new__  # builds a Completion without its Python-level __new
 # Set in __init__ and never changed: a clone shares them.
 _LAYOUT_ATTRIBUTES = frozenset(
     ("config", "layout", "station_names", "station_step", "step_stations", "_position", "areas",
-     "actions", "_proc_time")
+     "actions", "_proc_time", "_travel", "_next_step", "_accepts", "_proc_by_product", "_cycle",
+     "_share_cum")
 )  # fmt: skip
 
 
@@ -100,9 +113,11 @@ class _Loader:
         "index",
         "kind",
         "last_request",
+        "leg",
         "moving",
         "pending",
         "pos",
+        "product",
         "rstep",
         "rtype",
         "stop",
@@ -140,6 +155,8 @@ class _Loader:
         self.blocking_wait = False
         self.gripper = -1  # next work step of the held workpiece (steps = finished), -1 empty
         self.grip_wp = -1
+        self.product = -1  # product of the held workpiece (kept on lines with products only)
+        self.leg: list[float] = []  # passing times of the current motion (LineLayout.leg)
         self.token = 0  # bumped on every new action so stale events are ignored
         self.pending = False  # its action is complete, its request not served yet
         self.last_request = 0.0
@@ -182,9 +199,24 @@ class Line:
         self.n_loaders = layout.n_loaders
         self.actions: ActionSpace = layout.actions
         self._position = layout.position  # the layout's own list, read by the motion code
+        self._travel = layout.travel
+        self._leg = layout.leg
         self._proc_time = [
             self.config.step_processing_times[k] if k >= 0 else 0.0 for k in self.station_step
         ]
+        # Products: only a line with ``products`` keeps them (the rest of the code tests this).
+        cfg = self.config
+        self._products = layout.has_products
+        self._next_step = layout.next_step
+        self._accepts = layout.accepts
+        self._proc_by_product = [
+            [times[k] if k >= 0 else 0.0 for k in self.station_step]
+            for times in cfg.product_processing_times
+        ]
+        self._cycle = cfg.product_cycle
+        shares = cfg.product_shares or [1.0]
+        self._share_cum = [sum(shares[: j + 1]) for j in range(len(shares) - 1)]
+        self._mixed = self._products and self._cycle is None and layout.n_products > 1
         self._seed = seed
         # An observer of the episode's events (gantry_sb3.sim.trace); None costs one test per hook.
         self.trace: LineTracer | None = None
@@ -205,6 +237,7 @@ class Line:
         self._seq = 0
         self.machine: list[MachineState] = [EMPTY] * n
         self._machine_wp = [-1] * n
+        self._machine_product = [-1] * n  # lines with products only
         self._machine_token = [0] * n
         # Since when a station's workpiece waits for pick-up (Conveyor_In: its queue head).
         self.ready_since: list[float] = [0.0] * n
@@ -214,10 +247,15 @@ class Line:
             for s in range(1, n - 1):
                 self._ttf[s] = self._rng_fail.exponential(cfg.failures.mtbf)
         self._ci: deque[int] = deque()
+        self._ci_products: deque[int] = deque()  # lines with products only
         self.ci_count = 0
         self._arrival_paused = False
         self._next_wp = 0
         self.arrived = self.finished = self.destroyed = 0
+        n_products = self.layout.n_products
+        self.arrived_by_product = [0] * n_products  # counted on lines with products only
+        self.finished_by_product = [0] * n_products
+        self.destroyed_by_product = [0] * n_products
         self.deliveries: list[float] = []
         self._loaders = [
             _Loader(i, s, a)
@@ -236,10 +274,13 @@ class Line:
     def _seed_streams(self, seed: int | None) -> None:
         # Separate streams, so that one source's randomness does not shift another's when the
         # decisions differ (common random numbers across controllers).
-        arr, proc, fail = np.random.SeedSequence(seed).spawn(3)
+        root = np.random.SeedSequence(seed)
+        arr, proc, fail = root.spawn(3)
         self._rng_arrival = np.random.default_rng(arr)
         self._rng_proc = np.random.default_rng(proc)
         self._rng_fail = np.random.default_rng(fail)
+        # The product mix: spawned after the others, so lines without one keep their streams.
+        self._rng_product = np.random.default_rng(root.spawn(1)[0]) if self._mixed else None
 
     def clone(self, seed: int | None = None) -> Line:
         """An independent copy of the whole state, for looking ahead without touching this line.
@@ -389,6 +430,12 @@ class Line:
             ld.blocked_total + (now - ld.blocked_since if ld.blocked else 0.0)
             for ld in self._loaders
         ]
+        if self._products:
+            arrived = list(self.arrived_by_product)
+            finished = list(self.finished_by_product)
+            destroyed = list(self.destroyed_by_product)
+        else:
+            arrived, finished, destroyed = [self.arrived], [self.finished], [self.destroyed]
         return LineStats(
             sim_time=now,
             arrived=self.arrived,
@@ -401,6 +448,9 @@ class Line:
             invalid=list(self._invalid),
             blocked_time=blocked,
             deliveries=list(self.deliveries),
+            arrived_by_product=arrived,
+            finished_by_product=finished,
+            destroyed_by_product=destroyed,
         )
 
     # ------------------------------------------------------------------ read access
@@ -421,8 +471,26 @@ class Line:
         return self._loaders[i].blocked_by
 
     def gripper(self, i: int) -> int:
-        """Next work step of the workpiece in loader i's gripper; ``n_steps`` = finished; -1 empty."""
+        """Next work step of the workpiece in loader i's gripper on its product's route;
+        ``n_steps`` = its route is done; -1 empty."""
         return self._loaders[i].gripper
+
+    def product(self, station: int) -> int:
+        """Product of the workpiece at a station (Conveyor_In: its queue's head), -1 if none."""
+        if self._products:
+            if station == 0:
+                return self._ci_products[0] if self._ci_products else -1
+            return self._machine_product[station]
+        if station == 0:
+            return 0 if self.ci_count else -1
+        return 0 if self._machine_wp[station] >= 0 else -1
+
+    def gripper_product(self, i: int) -> int:
+        """Product of the workpiece in loader i's gripper, -1 if empty."""
+        ld = self._loaders[i]
+        if self._products:
+            return ld.product
+        return 0 if ld.gripper >= 0 else -1
 
     def is_blocking(self, i: int) -> bool:
         """Whether a neighbour of loader i is blocked by it."""
@@ -465,9 +533,8 @@ class Line:
         return ld.t_start + cfg.idle_time  # deadlock rule: it could not move at all
 
     def travel_time(self, a: int, b: int) -> float:
-        """Driving time between stations a and b, without the drive overhead."""
-        position = self._position
-        return abs(position[b] - position[a])
+        """Driving time between stations a and b (rest to rest), without the drive overhead."""
+        return self._travel[a][b]
 
     def is_valid(self, i: int, action: int) -> bool:
         """Whether ``action`` would do what it says for loader i now (else it is a no-op)."""
@@ -489,7 +556,12 @@ class Line:
             s = ld.pos
             if s == n - 1:
                 return g == self.n_steps
-            return 0 < s < n - 1 and self.station_step[s] == g and self.machine[s] == EMPTY
+            return (
+                0 < s < n - 1
+                and self.station_step[s] == g
+                and self.machine[s] == EMPTY
+                and (not self._products or self._accepts[ld.product][s])
+            )
         return action == n + 2
 
     # ------------------------------------------------------------------ events
@@ -540,6 +612,9 @@ class Line:
             self.machine[s] = EMPTY
             self._machine_wp[s] = -1
             self.destroyed += 1
+            if self._products:
+                self.destroyed_by_product[self._machine_product[s]] += 1
+                self._machine_product[s] = -1
             if self.trace is not None:
                 self.trace.machine(self.time, s, EMPTY)
             self._ttf[s] = self._rng_fail.exponential(self.config.failures.mtbf)
@@ -549,6 +624,15 @@ class Line:
         if self.ci_count >= self.config.conveyor_in_capacity:
             self._arrival_paused = True  # the source waits until Conveyor_In has room
             return
+        if self._products:
+            if self._cycle is not None:
+                p = self._cycle[self._next_wp % len(self._cycle)]
+            elif self._rng_product is not None:
+                p = bisect_right(self._share_cum, self._rng_product.random())
+            else:
+                p = 0
+            self._ci_products.append(p)
+            self.arrived_by_product[p] += 1
         self._ci.append(self._next_wp)
         self._next_wp += 1
         self.arrived += 1
@@ -571,7 +655,11 @@ class Line:
                 s = ld.pos
                 if s == 0:
                     ld.grip_wp = self._ci.popleft()
-                    ld.gripper = 0
+                    if self._products:
+                        p = ld.product = self._ci_products.popleft()
+                        ld.gripper = self._next_step[p][0]
+                    else:
+                        ld.gripper = 0
                     self.ci_count -= 1
                     self.ready_since[0] = now
                     if self._arrival_paused:
@@ -579,7 +667,12 @@ class Line:
                         self._on_arrival()
                 else:
                     ld.grip_wp = self._machine_wp[s]
-                    ld.gripper = self.station_step[s] + 1
+                    if self._products:
+                        p = ld.product = self._machine_product[s]
+                        ld.gripper = self._next_step[p][self.station_step[s] + 1]
+                        self._machine_product[s] = -1
+                    else:
+                        ld.gripper = self.station_step[s] + 1
                     self.machine[s] = EMPTY
                     self._machine_wp[s] = -1
                 ld.rtype = LOADED
@@ -588,15 +681,20 @@ class Line:
                 s = ld.pos
                 if s == self.n_stations - 1:
                     self.finished += 1
+                    if self._products:
+                        self.finished_by_product[ld.product] += 1
                     self.deliveries.append(now)
                     ld.rtype = DELIVERED
                 else:
                     self._machine_wp[s] = ld.grip_wp
+                    if self._products:
+                        self._machine_product[s] = ld.product
                     self._start_processing(s)
                     ld.rtype = UNLOADED
                     ld.rstep = self.station_step[s]
                 ld.gripper = -1
                 ld.grip_wp = -1
+                ld.product = -1
         elif kind == WAIT:
             self._n_waiting -= 1
             if ld.blocking_wait or self.is_blocking(ld.index):
@@ -614,7 +712,10 @@ class Line:
 
     def _start_processing(self, s: int) -> None:
         cfg = self.config
-        p = self._proc_time[s]
+        if self._products:
+            p = self._proc_by_product[self._machine_product[s]][s]
+        else:
+            p = self._proc_time[s]
         if cfg.processing_spread > 0:
             p = self._rng_proc.uniform(p - cfg.processing_spread, p + cfg.processing_spread)
         self.machine[s] = PROCESSING
@@ -676,14 +777,13 @@ class Line:
     def _occupied(self, ld: _Loader, t: float) -> tuple[int, int]:
         if not ld.moving or t < ld.t_dep:
             return (min(ld.pos, ld.stop), max(ld.pos, ld.stop)) if ld.moving else (ld.pos, ld.pos)
-        position = self._position
-        base = position[ld.pos]
+        leg = ld.leg
         t0 = ld.t_dep
         d = ld.dir
         x = ld.pos + d
         # The station being entered: the first one ahead not yet passed (strictly, so that the
         # moment a loader passes a station, that station is free for the loader behind).
-        while x != ld.stop and t0 + abs(position[x] - base) <= t:
+        while x != ld.stop and t0 + leg[x] <= t:
             x += d
         return (x, ld.stop) if d > 0 else (ld.stop, x)
 
@@ -708,8 +808,8 @@ class Line:
         ld.dir = d
         ld.stop = stop
         ld.t_dep = t + overhead
-        position = self._position
-        arrival = ld.t_dep + abs(position[stop] - position[ld.pos])
+        leg = ld.leg = self._leg(ld.pos, stop)
+        arrival = ld.t_dep + leg[stop]
         if self.trace is not None:
             self.trace.move(t, ld.index, ld.pos, stop, ld.t_dep, arrival)
         self._push(arrival, Line._on_stop, ld.index, ld.token)
@@ -727,8 +827,8 @@ class Line:
             ld.moving = True
             ld.stop = stop
             ld.t_dep = now
-            position = self._position
-            arrival = now + abs(position[stop] - position[ld.pos])
+            leg = ld.leg = self._leg(ld.pos, stop)  # from rest: it stopped here
+            arrival = now + leg[stop]
             if self.trace is not None:
                 self.trace.move(now, ld.index, ld.pos, stop, now, arrival)
             self._push(arrival, Line._on_stop, ld.index, ld.token)
@@ -765,8 +865,7 @@ class Line:
         # A neighbour moving away frees the station in front at a known time.
         x = ld.pos + ld.dir
         if other.moving and other.dir == ld.dir and x != other.stop:
-            position = self._position
-            t = other.t_dep + abs(position[x] - position[other.pos])
+            t = other.t_dep + other.leg[x]
             if t > self.time:  # else the station is free already (same expression as _occupied)
                 self._push(t, Line._on_release, ld.index, ld.token)
 

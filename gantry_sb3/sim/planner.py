@@ -36,8 +36,11 @@ def line_value(line: Line) -> float:
     """Parts finished, plus each workpiece's share of the work already done on it.
 
     A workpiece counts ``k / (K + 1)`` after k of the line's K steps, plus the share of the
-    processing done while a machine works on it (delivery is the last of the K + 1 stages).
+    processing done while a machine works on it (delivery is the last of the K + 1 stages). On
+    a line with products K is the length of the workpiece's own route.
     """
+    if line.layout.has_products:
+        return _product_line_value(line)
     stages = line.n_steps + 1
     done = 0.0
     for i in range(line.n_loaders):
@@ -56,6 +59,42 @@ def line_value(line: Line) -> float:
         elif state == FINISHED:
             done += steps[s] + 1
     return line.finished + done / stages
+
+
+def _product_line_value(line: Line) -> float:
+    """:func:`line_value` where each workpiece's stages are those of its product's route."""
+    layout = line.layout
+    # Per product: the stages done once a step is done (index: step), the route's stages.
+    done_at = []
+    for route in layout.routes:
+        at = [0] * line.n_steps
+        for j, k in enumerate(route):
+            at[k] = j + 1
+        done_at.append(at)
+    stages = [len(route) + 1 for route in layout.routes]
+    value = float(line.finished)
+    for i in range(line.n_loaders):
+        g = line.gripper(i)
+        if g >= 0:
+            p = line.gripper_product(i)
+            route = layout.routes[p]
+            value += (route.index(g) if g < line.n_steps else len(route)) / stages[p]
+    machine = line.machine
+    steps = line.station_step
+    proc = line.layout.config.product_processing_times
+    for s in range(1, line.n_stations - 1):
+        state = machine[s]
+        if state != PROCESSING and state != FINISHED:
+            continue
+        p = line.product(s)
+        k = steps[s]
+        before = done_at[p][k] - 1  # stages done before this step
+        if state == PROCESSING:
+            left = (line.expected_finish[s] - line.time) / proc[p][k]
+            value += (before + min(max(1.0 - left, 0.0), 1.0)) / stages[p]
+        else:
+            value += (before + 1) / stages[p]
+    return value
 
 
 class RolloutPlanner:
@@ -120,6 +159,7 @@ class RolloutPlanner:
             isinstance(cfg.arrival_interval, tuple)
             or cfg.processing_spread > 0
             or cfg.failures.enabled
+            or (len(cfg.products) > 1 and cfg.product_sequence is None)  # a seeded mix
         )
 
     def decide(self, line: Line, loader: int) -> int:

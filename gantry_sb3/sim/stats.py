@@ -1,10 +1,14 @@
-"""Small statistics helpers for reports (mean and 95% confidence interval)."""
+"""Small statistics helpers for reports (mean and 95% confidence interval, per product)."""
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from gantry_sb3.sim.backend import LineStats
 
 # Two-sided 97.5% quantiles of Student's t for 1..30 degrees of freedom; beyond, the normal's.
 _T975 = (
@@ -40,3 +44,18 @@ def summarize(values: Sequence[float]) -> Summary:
     var = sum((v - mean) ** 2 for v in values) / (n - 1)
     t = _T975[n - 2] if n - 1 <= len(_T975) else 1.96
     return Summary(mean, t * math.sqrt(var / n), min(values), max(values), n)
+
+
+def by_product(episodes: Sequence[LineStats], names: Sequence[str]) -> dict[str, dict[str, object]]:
+    """Per product: throughput/h and finished parts (each a :class:`Summary` as a dict) and
+    the mean arrivals per episode, over ``episodes`` of a line with these products."""
+    out: dict[str, dict[str, object]] = {}
+    for j, name in enumerate(names):
+        out[name] = {
+            "throughput_per_hour": summarize(
+                [e.throughput_per_hour_by_product[j] for e in episodes]
+            ).as_dict(),
+            "finished": summarize([float(e.finished_by_product[j]) for e in episodes]).as_dict(),
+            "arrived": sum(e.arrived_by_product[j] for e in episodes) / len(episodes),
+        }
+    return out

@@ -1,0 +1,17 @@
+description: "Three loaders on the 4x2 line, two products in the cycle A, A, B; B skips step 1; Station_C and Station_G take only A, Station_D and Station_H only B"
+line:
+  steps: 4
+  machines_per_step: 2
+  loaders:
+    - {area: [Conveyor_In, Station_D]}
+    - {area: [Station_C, Station_F]}
+    - {area: [Station_E, Conveyor_Out]}
+  products:
+    - {name: A, route: [1, 2, 3, 4]}
+    - {name: B, route: [2, 3, 4], processing_times: [12, 8, 10]}
+  product_sequence: [A, A, B]
+  accepts:
+    Station_C: [A]
+    Station_D: [B]
+    Station_G: [A]
+    Station_H: [B]
