@@ -172,7 +172,7 @@ def run_entry(e: Entry, args: argparse.Namespace, seed: int) -> dict[str, Any]:
     data["training"] = {**(data.get("training") or {}), "seed": seed}
     cfg_file = cfg_dir / f"{slug(e)}-s{seed}.yaml"
     cfg_file.write_text(yaml.safe_dump(data, sort_keys=False))
-    log = root.with_suffix(".log")
+    log = root.parent / f"{root.name}.log"  # not with_suffix: slugs hold dots (0.5)
     t0 = time.perf_counter()
     with log.open("w") as out:
         train = subprocess.run(
