@@ -19,14 +19,19 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from gantry_sb3.config.env import EnvConfig
-from gantry_sb3.config.line import FailureConfig, LineConfig
+from gantry_sb3.config.line import FailureConfig, LineConfig, LoaderConfig, ProductConfig
 from gantry_sb3.config.run import load_run_config
 from gantry_sb3.sim.backend import Kind, LineBackend, MachineState
 from gantry_sb3.sim.factory import make_line
 from gantry_sb3.sim.generator import generate_line
 from gantry_sb3.sim.line import Line
 from gantry_sb3.wrappers.decision import GlobalDecision, LoaderDecision
-from gantry_sb3.wrappers.observation import KINDS, global_observation, make_observation
+from gantry_sb3.wrappers.observation import (
+    KINDS,
+    global_observation,
+    longest_action,
+    make_observation,
+)
 
 CI, A, B, C, D, E, F, OUT = range(8)
 LOAD, UNLOAD, WAIT = 8, 9, 10  # global action ids of the 8-station line
@@ -187,6 +192,45 @@ def test_failed_machine_reads_one() -> None:
     assert checked > 0, "no failed machine seen: the test line should fail often"
 
 
+def test_brings_only_what_a_shared_station_takes() -> None:
+    """Products: loader 1 brings loader 2 a step-2 workpiece of product a (Station_D and E, in
+    both areas, take it), not one of product b (only Station_C, outside loader 2's area)."""
+    cfg = LineConfig(
+        steps=3,
+        machines_per_step=[2, 3, 2],  # A B | C D E | F G
+        products=[ProductConfig(name="a"), ProductConfig(name="b")],
+        product_sequence=["a", "b"],
+        accepts={"Station_C": ["b"], "Station_D": ["a"], "Station_E": ["a"]},
+        loaders=[
+            LoaderConfig(area=("Conveyor_In", "Station_F")),
+            LoaderConfig(area=("Station_D", "Conveyor_Out")),
+        ],
+    )
+    line = Line(cfg, seed=0)
+    seen = make_observation("anticipating", line, 1)
+    brings = seen.describe().index("L1.brings")
+    ci, a, b, d, g = 0, 1, 2, 4, 7
+    n = line.n_stations
+    load, unload, wait = n, n + 1, n + 2
+    plans = {
+        0: [load, a, unload, ci, load, b, unload, a, load, d, unload, b, load],
+        1: [g],  # out of the way, then it waits
+    }
+    held: list[tuple[int, float]] = []  # (product loader 1 holds, L1.brings) at its requests
+    while (i := line.next_request(600.0)) >= 0:
+        if i == 0 and line.gripper(0) == 1:  # a step-2 workpiece
+            held.append((line.gripper_product(0), float(seen.build()[brings])))
+        if i == 0 and not plans[0]:
+            break  # its last load is done
+        plan = plans[i]
+        if not plan or (plan[0] == load and not line.is_valid(i, load)):
+            line.apply(i, wait)  # until the workpiece is there
+        else:
+            line.apply(i, plan.pop(0))
+    assert not plans[0], f"loader 1's plan not played: {plans[0]}"
+    assert held[0] == (0, 1.0) and held[-1] == (1, 0.0), held
+
+
 # ---------------------------------------------------------------------------- action_end
 class BusyPlayer:
     """Unload or load when it can, else mostly drive to where it could, else something valid.
@@ -231,35 +275,80 @@ class BusyPlayer:
         return int(self.rng.choice(valid))
 
 
+generated_lines = st.builds(
+    lambda seed, products, kinematics: generate_line(
+        seed, products=products, kinematics=kinematics
+    ),
+    seed=st.integers(0, 2**31 - 1),
+    products=st.sampled_from([0, 0, 2, 3]),
+    kinematics=st.booleans(),
+)
+
+
+class LegCounter:
+    """A line tracer (the hooks of :mod:`gantry_sb3.sim.trace`) counting each loader's legs of
+    motion: a drive that stops on the way and goes on has two."""
+
+    def __init__(self, n_loaders: int) -> None:
+        self.legs = [0] * n_loaders
+
+    def move(self, t: float, loader: int, frm: int, to: int, depart: float, arrive: float) -> None:
+        self.legs[loader] += 1
+
+    def start(self, *_: object) -> None: ...
+    def end(self, *_: object) -> None: ...
+    def block(self, *_: object) -> None: ...
+    def unblock(self, *_: object) -> None: ...
+    def machine(self, *_: object) -> None: ...
+    def arrival(self, *_: object) -> None: ...
+
+
 @GENERATED
-@given(line_seed=st.integers(0, 2**31 - 1), play_seed=st.integers(0, 1000))
-def test_action_end_is_when_the_action_ends(line_seed: int, play_seed: int) -> None:
-    """An action neither blocked nor a wait ends exactly at its planned end; a wait no later."""
-    line = make_line(generate_line(line_seed), play_seed)
+@given(cfg=generated_lines, play_seed=st.integers(0, 1000))
+def test_action_end_is_when_the_action_ends(cfg: LineConfig, play_seed: int) -> None:
+    """An action neither blocked nor a wait ends exactly at its planned end, a wait no later.
+
+    With kinematics each stop on the way costs time, and the plan knows only the stop it has:
+    a drive that stopped at most once (two legs) ends exactly as planned, one that had to stop
+    again no earlier.
+    """
+    line = make_line(cfg, play_seed)
+    counter = LegCounter(line.n_loaders)
+    line.trace = counter
     player = BusyPlayer(play_seed)
     planned = [np.nan] * line.n_loaders
     ends = 0
     while (i := line.next_request(900.0)) >= 0:
         done = line.completion[i]
+        legs = counter.legs[i]
         if done.kind == Kind.WAIT:
             assert line.time <= planned[i] + 1e-9
         elif done.action >= 0 and not done.blocked:
-            assert line.time == pytest.approx(planned[i], abs=1e-9), done
-            ends += 1
+            if cfg.kinematics is None or done.kind != Kind.DRIVE or legs <= 2:
+                assert line.time == pytest.approx(planned[i], abs=1e-9), done
+                ends += 1
+            else:
+                assert line.time >= planned[i] - 1e-9, done
         assert line.action_end(i) == line.time  # requesting: no action
+        counter.legs[i] = 0
         line.apply(i, player.decide(line, i))
         planned[i] = line.action_end(i)
         assert planned[i] > line.time
     assert ends > 0
 
 
+def test_longest_action_of_the_default_line() -> None:
+    # the drive over the whole track (10.75 s) beats the wait timeout (10 s) and every drive
+    # across a work area (at most 6.25 s, Station_C -> Conveyor_Out)
+    assert longest_action(Line(LineConfig(), seed=0)) == LONGEST_ACTION
+
+
 # ---------------------------------------------------------------------------- names and bounds
 @GENERATED
-@given(line_seed=st.integers(0, 2**31 - 1), play_seed=st.integers(0, 1000))
-def test_generated_lines_stay_in_bounds(line_seed: int, play_seed: int) -> None:
+@given(cfg=generated_lines, play_seed=st.integers(0, 1000))
+def test_generated_lines_stay_in_bounds(cfg: LineConfig, play_seed: int) -> None:
     """Names match the vectors; every observation lies in its Box, and the times need no
     clipping on the built-in line (the scales are really the longest action and processing)."""
-    cfg = generate_line(line_seed)
     line = make_line(cfg, play_seed)
     env = EnvConfig(observation="anticipating")
     decisions = [LoaderDecision(line, i, env) for i in range(line.n_loaders)]
@@ -269,14 +358,9 @@ def test_generated_lines_stay_in_bounds(line_seed: int, play_seed: int) -> None:
         names = d.observation.describe()
         assert len(names) == d.observation.size == d.observation.space.shape[0]
         assert len(set(names)) == len(names)
-    longest_action = max(
-        cfg.load_time,
-        cfg.unload_time,
-        cfg.wait_timeout,
-        cfg.idle_time,
-        cfg.drive_overhead + sum(cfg.segment_times),
-    )
-    longest_processing = max(cfg.step_processing_times) + cfg.processing_spread
+    longest = longest_action(line)
+    times = cfg.product_processing_times
+    longest_processing = max(max(t) for t in times) + cfg.processing_spread
     player = BusyPlayer(play_seed)
     while (i := line.next_request(900.0)) >= 0:
         now = line.time
@@ -284,7 +368,7 @@ def test_generated_lines_stay_in_bounds(line_seed: int, play_seed: int) -> None:
         assert obs in decisions[i].observation.space, decisions[i].observation.describe()
         assert single.observe(i) in single.space
         for j in range(line.n_loaders):
-            assert 0.0 <= line.action_end(j) - now <= longest_action + 1e-9
+            assert 0.0 <= line.action_end(j) - now <= longest + 1e-9
         for s in range(1, line.n_stations - 1):
             if line.machine[s] == MachineState.PROCESSING:
                 assert 0.0 <= line.expected_finish[s] - now <= longest_processing + 1e-9
@@ -292,7 +376,7 @@ def test_generated_lines_stay_in_bounds(line_seed: int, play_seed: int) -> None:
         values = dict(zip(decisions[i].observation.describe(), obs, strict=True))
         for j in (i - 1, i + 1):
             if 0 <= j < line.n_loaders:
-                want = (line.action_end(j) - now) / longest_action
+                want = (line.action_end(j) - now) / longest
                 assert values[f"L{j + 1}.remaining"] == pytest.approx(want, abs=1e-6)
         lo, hi = line.areas[i]
         for s in range(max(lo, 1), min(hi, line.n_stations - 2) + 1):

@@ -35,13 +35,16 @@ remaining action time, the queue and every machine's remaining time to its globa
     remaining         (expected finish - now) / longest processing time      ``<machine>.remaining``
                       while processing; 1 while failed (the repair time is random and not
                       readable: "not soon"); 0 when empty or finished
-Scales come from the line: the longest processing time is the largest step time plus the
-processing spread; the longest action the largest of load, unload, wait timeout, idle time and
-drive overhead plus the track's travel span. Every value is clipped to [0, 1]. The remaining
-action time is the backend's :meth:`~gantry_sb3.sim.backend.LineBackend.action_end` (a wait:
-its timeout; a drive: arrival at full speed); an idle neighbour reads 0. "Brings" shows a
-hand-over before it happens: the next step of the neighbour's workpiece (or Conveyor_Out) has a
-station in both areas.
+Scales come from the line: the longest processing time is the largest step time (of any
+product) plus the processing spread; the longest action (:func:`longest_action`) the largest of
+load, unload, wait timeout, idle time and the drive overhead plus the longest drive (over the
+track, or across a work area with one stop). On the built-in line no value needs clipping; every
+value is clipped to [0, 1] all the same (another backend's times). The remaining action time is
+the backend's :meth:`~gantry_sb3.sim.backend.LineBackend.action_end` (a wait: its timeout; a
+drive: arrival through its planned stop, a blocked one as if its way cleared now); an idle
+neighbour reads 0. "Brings" shows a hand-over before it happens: a station of the next step of
+the neighbour's workpiece (or Conveyor_Out once finished) lies in both areas and takes its
+product.
 
 Names come from :meth:`describe`; feature names are unique. Features lie in [0, 1] (the local
 and global ones are 0 or 1), so the space is ``Box(0, 1, (size,), float32)``.
@@ -185,20 +188,17 @@ class _TimingBlock:
         area: tuple[int, int] | None,
         feats: _Features,
     ) -> None:
-        cfg = line.layout.config
+        layout = line.layout
+        cfg = layout.config
         names = line.station_names
         last = line.n_stations - 1
-        self.action_scale = 1.0 / max(
-            cfg.load_time,
-            cfg.unload_time,
-            cfg.wait_timeout,
-            cfg.idle_time,
-            cfg.drive_overhead + line.travel_time(0, last),
-        )
-        self.processing_scale = 1.0 / (max(cfg.step_processing_times) + cfg.processing_spread)
+        self.action_scale = 1.0 / longest_action(line)
+        longest_processing = max(max(times) for times in cfg.product_processing_times)
+        self.processing_scale = 1.0 / (longest_processing + cfg.processing_spread)
         self.ci_scale = 1.0 / cfg.conveyor_in_capacity
-        # (loader, offset, offset of its brings flag, the flag by gripper value + 1)
-        self.loaders: list[tuple[int, int, int, list[bool]]] = []
+        self.products = layout.has_products
+        # (loader, offset, offset of its brings flag, the flag by gripper value + 1 and product)
+        self.loaders: list[tuple[int, int, int, list[list[bool]]]] = []
         for j in loaders:
             off = feats.add([f"L{j + 1}.remaining"])
             brings_off, brings = -1, []
@@ -218,8 +218,10 @@ class _TimingBlock:
         now = line.time
         for j, off, brings_off, brings in self.loaders:
             buf[off] = min(max((line.action_end(j) - now) * self.action_scale, 0.0), 1.0)
-            if brings_off >= 0 and brings[line.gripper(j) + 1]:
-                buf[brings_off] = 1.0
+            if brings_off >= 0:
+                g = line.gripper(j)
+                if g >= 0 and brings[g + 1][line.gripper_product(j) if self.products else 0]:
+                    buf[brings_off] = 1.0
         if self.ci_off >= 0:
             buf[self.ci_off] = min(line.ci_count * self.ci_scale, 1.0)
         if self.machines:
@@ -234,16 +236,49 @@ class _TimingBlock:
                     buf[off] = 1.0
 
 
-def _unloads_into(line: LineBackend, own: tuple[int, int], other: tuple[int, int]) -> list[bool]:
-    """By gripper value + 1 (empty, next step 1..K, finished): whether a loader of area ``own``
-    can unload such a workpiece at a station that also lies in area ``other``."""
-    lo, hi = max(own[0], other[0]), min(own[1], other[1])
-    both = range(lo, hi + 1)
+def longest_action(line: LineBackend) -> float:
+    """The scale of the remaining action times: the longest a loader's action can still take.
+
+    The largest of load, unload, the wait timeout, the idle time, a drive (or a no-op drive)
+    over the whole track and a drive across a work area that stops once on the way (with
+    kinematics two profiles can take longer than one over the track), each drive with its
+    overhead.
+    """
+    cfg = line.layout.config
+    travel = line.travel_time
+    drives = [travel(0, line.n_stations - 1)]
+    for lo, hi in line.areas:
+        drives.extend(travel(lo, s) + travel(s, hi) for s in range(lo, hi + 1))
+    return max(
+        cfg.load_time,
+        cfg.unload_time,
+        cfg.wait_timeout,
+        cfg.idle_time,
+        cfg.drive_overhead + max(drives),
+    )
+
+
+def _unloads_into(
+    line: LineBackend, own: tuple[int, int], other: tuple[int, int]
+) -> list[list[bool]]:
+    """``[gripper value + 1][product]`` (gripper: empty, next step 1..K, finished): whether a
+    loader of area ``own`` can unload such a workpiece at a station that also lies in area
+    ``other`` (one of that step that takes the product)."""
+    layout = line.layout
+    both = range(max(own[0], other[0]), min(own[1], other[1]) + 1)
     last = line.n_stations - 1
-    flags = [False]  # empty gripper
-    for k in range(line.n_steps):
-        flags.append(any(line.station_step[s] == k for s in both))
-    flags.append(last in both)
+    steps = [*range(line.n_steps), line.n_steps]  # n_steps: finished, for Conveyor_Out
+    flags = [[False] * layout.n_products]  # empty gripper
+    for k in steps:
+        flags.append(
+            [
+                any(
+                    (s == last if k == line.n_steps else line.station_step[s] == k) and accepts[s]
+                    for s in both
+                )
+                for accepts in layout.accepts
+            ]
+        )
     return flags
 
 

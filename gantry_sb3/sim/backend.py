@@ -339,7 +339,8 @@ class LineBackend(Protocol):
 
     def action_end(self, i: int) -> float:
         """Planned end of loader i's current action if nothing intervenes (a wait: its timeout;
-        a drive: arrival at its target at full speed); ``time`` if it has none.
+        a drive: arrival at its target through the stop it has planned, a blocked one as if its
+        way cleared now); ``time`` if it has none.
 
         Read only by the ``anticipating`` observation. This default, for a backend that cannot
         plan (it subclasses the protocol), says "ending now": the feature then reads 0.

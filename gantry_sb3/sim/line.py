@@ -510,8 +510,9 @@ class Line:
         none (it is requesting, or its action is complete and its request not yet served).
 
         Load, unload and no-ops end when scheduled; a wait at its timeout (a change may end it
-        sooner); a drive when it reaches its target at full speed from where it is, a blocked
-        one after the drive overhead from now (its neighbour may hold it longer).
+        sooner); a drive when it reaches its target through the stop it has planned (in front of
+        a neighbour, which then moves on; with kinematics it starts again from rest there), a
+        blocked one after the drive overhead from now (its neighbour may hold it longer).
         """
         ld = self._loaders[i]
         now = self.time
@@ -527,7 +528,8 @@ class Line:
             drive = cfg.drive_overhead + self.travel_time(ld.pos, ld.action)
             return ld.t_start + max(drive, cfg.idle_time)
         if ld.moving:
-            return ld.t_dep + self.travel_time(ld.pos, ld.target)
+            travel = self.travel_time
+            return ld.t_dep + travel(ld.pos, ld.stop) + travel(ld.stop, ld.target)
         if ld.blocked:
             return now + cfg.drive_overhead + self.travel_time(ld.pos, ld.target)
         return ld.t_start + cfg.idle_time  # deadlock rule: it could not move at all
