@@ -1,11 +1,12 @@
 """The package's import structure: no import cycles, and the layers import only downwards.
 
-    config <- sim <- wrappers <- learning <- cli
+    config <- sim <- wrappers <- learning <- bridge <- cli
 
 A module may import its own layer and the layers to its left. ``sim`` uses nothing of
 Gymnasium, PettingZoo, SB3 or torch (nor does ``config``, below it); ``wrappers`` nothing of
-SB3 or torch. The root package ``gantry_sb3`` (a lazy facade: ``gantry_sb3.MaskedDQN``) and
-``__main__`` sit on top and are imported by no module of the package.
+SB3 or torch; no layer below ``bridge`` anything of the HTTP stack (FastAPI, uvicorn, httpx).
+The root package ``gantry_sb3`` (a lazy facade: ``gantry_sb3.MaskedDQN``) and ``__main__`` sit
+on top and are imported by no module of the package.
 
 Every ``import`` statement counts, also those inside functions (lazy imports) and under
 ``TYPE_CHECKING``: a lazy import still ties the two modules together, and an import cycle made
@@ -29,7 +30,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 # Package name -> its source folder (wrappers/ is installed as gantry_sb3.wrappers).
 SOURCES = {"gantry_sb3": ROOT / "gantry_sb3", "gantry_sb3.wrappers": ROOT / "wrappers"}
-LAYERS = ("config", "sim", "wrappers", "learning", "cli")
+LAYERS = ("config", "sim", "wrappers", "learning", "bridge", "cli")
 TOP = ("gantry_sb3", "gantry_sb3.__main__")  # above every layer
 LAYER_PACKAGES = {
     "gantry_sb3.config": "config",
@@ -37,14 +38,17 @@ LAYER_PACKAGES = {
     "gantry_sb3.sim": "sim",
     "gantry_sb3.wrappers": "wrappers",
     "gantry_sb3.learning": "learning",
+    "gantry_sb3.bridge": "bridge",
     "gantry_sb3.cli": "cli",
     # The module path zips saved before the learning/ layout name for MaskedDQN.
     "gantry_sb3.dqn": "learning",
 }
+_HTTP = ("fastapi", "starlette", "uvicorn", "httpx")  # the bridge's transport
 FORBIDDEN = {  # third-party packages a layer must not import
-    "config": ("gymnasium", "pettingzoo", "stable_baselines3", "sb3_contrib", "torch"),
-    "sim": ("gymnasium", "pettingzoo", "stable_baselines3", "sb3_contrib", "torch"),
-    "wrappers": ("stable_baselines3", "sb3_contrib", "torch"),
+    "config": ("gymnasium", "pettingzoo", "stable_baselines3", "sb3_contrib", "torch", *_HTTP),
+    "sim": ("gymnasium", "pettingzoo", "stable_baselines3", "sb3_contrib", "torch", *_HTTP),
+    "wrappers": ("stable_baselines3", "sb3_contrib", "torch", *_HTTP),
+    "learning": _HTTP,
 }
 
 

@@ -37,7 +37,7 @@ import numpy as np
 
 from gantry_sb3.config.env import EnvConfig
 from gantry_sb3.config.line import LineConfig
-from gantry_sb3.sim.backend import Controller
+from gantry_sb3.sim.backend import Controller, LineBackend
 from gantry_sb3.sim.controllers import FifoController
 from gantry_sb3.sim.episode import Episode
 from gantry_sb3.sim.factory import make_line
@@ -50,7 +50,8 @@ class SharedLine:
 
     ``co_players`` maps loader -> controller for loaders without a view; every other loader
     without a view is played by one shared :class:`FifoController` (so FIFO loaders coordinate
-    their jobs). ``seed`` seeds the sequence of episode seeds.
+    their jobs). ``seed`` seeds the sequence of episode seeds. ``backend`` replaces the line
+    :func:`~gantry_sb3.sim.factory.make_line` would build (an external simulator's).
     """
 
     def __init__(
@@ -59,9 +60,11 @@ class SharedLine:
         env_config: EnvConfig | None = None,
         seed: int | None = None,
         co_players: Mapping[int, Controller] | None = None,
+        backend: LineBackend | None = None,
     ) -> None:
         self.env_config = env_config if env_config is not None else EnvConfig()
-        self.line = line = make_line(line_config, seed)
+        # ``backend``: a line built elsewhere (an external simulator's), instead of make_line's.
+        self.line = line = backend if backend is not None else make_line(line_config, seed)
         self.end_time = self.env_config.episode_seconds
         self.rewards = RewardCalculator(self.env_config.rewards, line.n_steps, line.n_loaders)
         self._fifo = FifoController()

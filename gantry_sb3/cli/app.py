@@ -18,6 +18,7 @@ from gantry_sb3.cli.generate import generate_command
 from gantry_sb3.cli.plot import plot_command
 from gantry_sb3.cli.presets import presets_command
 from gantry_sb3.cli.replay import replay_command
+from gantry_sb3.cli.serve import serve_command
 from gantry_sb3.cli.simulate import simulate_command
 from gantry_sb3.cli.sweep import sweep_command
 from gantry_sb3.cli.train import train_command
@@ -35,6 +36,7 @@ app.command("generate")(generate_command)
 app.command("train")(train_command)
 app.command("evaluate")(evaluate_command)
 app.command("export")(export_command)
+app.command("serve")(serve_command)
 app.command(
     "plot",
     help="Write PNG figures of runs (training curve, deliveries, actions) or, with --gantt, "

@@ -2,7 +2,8 @@
 
 The options become a run config and a run directory in :mod:`gantry_sb3.config.train_options`
 (defaults, budgets, names, the resume rules); this module runs the trainer and turns signals
-and errors into one line and an exit code.
+and errors into one line and an exit code. ``--listen HOST:PORT`` trains from an external
+simulator speaking the contract of ``docs/bridge.md`` instead of the built-in line.
 """
 
 from __future__ import annotations
@@ -18,6 +19,8 @@ from gantry_sb3.config.run import AgentConfig, TrainingConfig
 from gantry_sb3.config.train_options import TrainOptions
 
 if TYPE_CHECKING:
+    import socket
+
     from gantry_sb3.config.run import RunConfig
     from gantry_sb3.learning.rundir import RunDirectory
 
@@ -58,6 +61,21 @@ def train_command(
         bool, typer.Option("--overwrite", help="replace an existing run directory")
     ] = False,
     progress: Annotated[bool, typer.Option(help="show a progress bar")] = True,
+    listen: Annotated[
+        str | None,
+        typer.Option(
+            help="learn from an external simulator that calls this HOST:PORT (docs/bridge.md)"
+        ),
+    ] = None,
+    token: Annotated[
+        str | None, typer.Option(help="with --listen: bearer token every request must carry")
+    ] = None,
+    timeout: Annotated[
+        float,
+        typer.Option(
+            min=0.1, help="with --listen: seconds without a request before an episode is dropped"
+        ),
+    ] = 60.0,
 ) -> None:
     """Train one model per loader (independent learners) and write a run directory."""
     from gantry_sb3.config.train_options import plan_training
@@ -78,18 +96,59 @@ def train_command(
         save_replay=save_replay,
         overwrite=overwrite,
     )
+    address = _listen_address(listen, token) if listen is not None else None
+    if listen is None and token is not None:
+        fail("--token needs --listen")
     try:
         if resume is not None:
             cfg, run = _stopped_run(resume, options)
         else:
             plan = plan_training(options)
+            cfg, run = plan.config, RunDirectory(plan.run_dir)
+        if address is not None:
+            from gantry_sb3.sim.external import BridgeError, check_supported
+
+            if cfg.training.sarl:
+                fail("--listen trains per-agent views (threaded or alternating), not --sarl")
+            try:
+                check_supported(cfg.line)
+            except BridgeError as exc:
+                fail(f"--listen: {exc}")
+        sock = _bind(*address) if address is not None else None
+        if resume is None:
             for note in plan.notes:
                 typer.echo(note)
-            cfg, run = plan.config, RunDirectory(plan.run_dir)
             run.create(overwrite=overwrite, config_text=cfg.to_yaml())
     except ConfigError as exc:
         fail(str(exc))
-    _train(cfg, run, resume=resume is not None, progress=progress)
+    listening = (sock, token, timeout) if sock is not None else None
+    _train(cfg, run, resume=resume is not None, progress=progress, listening=listening)
+
+
+def _listen_address(listen: str, token: str | None) -> tuple[str, int]:
+    """The checked --listen address (before anything is written); needs the [bridge] extra."""
+    try:
+        import fastapi  # noqa: F401
+        import uvicorn  # noqa: F401
+    except ImportError as exc:
+        fail(f"--listen needs the bridge extra ({exc.name} is missing): pip install -e '.[bridge]'")
+    from gantry_sb3.bridge.server import ListenError, check_exposure, parse_listen
+
+    try:
+        host, port = parse_listen(listen)
+        check_exposure(host, token)
+    except ListenError as exc:
+        fail(str(exc))
+    return host, port
+
+
+def _bind(host: str, port: int) -> socket.socket:
+    from gantry_sb3.bridge.server import ListenError, bind
+
+    try:
+        return bind(host, port)
+    except ListenError as exc:
+        fail(str(exc))
 
 
 def _stopped_run(root: Path, options: TrainOptions) -> tuple[RunConfig, RunDirectory]:
@@ -111,8 +170,18 @@ def _stopped_run(root: Path, options: TrainOptions) -> tuple[RunConfig, RunDirec
     return resumed_config(saved, state, options.episodes, root), run
 
 
-def _train(cfg: RunConfig, run: RunDirectory, resume: bool, progress: bool) -> None:
-    """Run the trainer; Ctrl-C and SIGTERM checkpoint and exit 130 and 143 with one line."""
+def _train(
+    cfg: RunConfig,
+    run: RunDirectory,
+    resume: bool,
+    progress: bool,
+    listening: tuple[socket.socket, str | None, float] | None = None,
+) -> None:
+    """Run the trainer; Ctrl-C and SIGTERM checkpoint and exit 130 and 143 with one line.
+
+    ``listening`` (a bound socket, the token, the drop timeout): the trainer learns from the
+    external simulator that calls that socket.
+    """
     import signal
     import threading
     from collections.abc import Callable
@@ -187,10 +256,24 @@ def _train(cfg: RunConfig, run: RunDirectory, resume: bool, progress: bool) -> N
                 info=f"{row['throughput_per_hour']:.0f}/h  ε {row['epsilon']:.3f}",
             )
 
+        link = http = None
+        if listening is not None:
+            from gantry_sb3.bridge.app import create_app
+            from gantry_sb3.bridge.server import HttpServer
+            from gantry_sb3.sim.external import ExternalLink
+
+            sock, token, timeout = listening
+            link = ExternalLink(cfg.line, timeout=timeout, episode_seconds=cfg.env.episode_seconds)
         try:
-            trainer = Trainer(cfg, run, resume=resume, on_episode=on_episode)
+            trainer = Trainer(cfg, run, resume=resume, on_episode=on_episode, external=link)
         except ConfigError as exc:
             fail(str(exc))
+        if link is not None:
+            http = HttpServer(create_app(link, token), sock).start()
+            typer.echo(
+                f"listening on {http.url} (docs at {http.url}/docs); the budget counts sim_end "
+                f"calls; an episode without a request for {timeout:g} s is dropped"
+            )
         stop_trainer.append(trainer.request_stop)
         if received:
             trainer.request_stop()
@@ -225,6 +308,11 @@ def _train(cfg: RunConfig, run: RunDirectory, resume: bool, progress: bool) -> N
             fail(str(exc))
         except OSError as exc:
             fail(f"cannot write {describe_os_error(exc)}; {resume_hint()}", code=1)
+        finally:
+            if link is not None:
+                link.close("training is over")
+            if http is not None:
+                http.stop()
         what = "validated" if rec.validate is not None else "moving average"
         best = (
             f"best {what} {rec.best_score:.1f}/h at episode {rec.best_episode}"

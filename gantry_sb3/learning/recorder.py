@@ -313,6 +313,12 @@ class AgentEpisodeCallback(BaseCallback):
         dones = loc.get("dones")
         if dones is not None and bool(np.asarray(dones).reshape(-1)[0]):
             info = loc["infos"][0]
+            if getattr(info.get("episode_stats"), "dropped", False):
+                # An external simulator abandoned it: truncated, learned from, not counted.
+                self._counts[:] = 0
+                self._reward = 0.0
+                self._losses.clear()
+                return not (self.recorder.stop_requested or self.should_stop())
             total = max(int(self._counts.sum()), 1)
             for name, c in zip(self.action_names, self._counts, strict=True):
                 self.logger.record(f"actions/{name}", float(c) / total)

@@ -11,6 +11,12 @@ alternating
 
 Both write the same run directory (see :mod:`gantry_sb3.learning.rundir`). A new run writes a
 checkpoint at episode 0, before its first step, so a run killed at any moment can be resumed.
+
+With an external simulator (``external``, an :class:`~gantry_sb3.sim.external.ExternalLink`
+that a transport feeds) the views' lines are :class:`~gantry_sb3.sim.external.ExternalLine`
+objects and everything else is the same: the budget counts the twin's ``sim_end`` calls (a dropped
+episode is truncated and not counted); in the alternating mode each agent's line runs the twin's
+episodes of its turn and is parked between turns (see that module).
 """
 
 from __future__ import annotations
@@ -40,6 +46,7 @@ from gantry_sb3.learning.rundir import (
     atomic_write_text,
 )
 from gantry_sb3.learning.vec_env import ViewVecEnv
+from gantry_sb3.sim.external import ExternalLine, ExternalLink
 from gantry_sb3.wrappers import AgentView, GlobalView, SharedLine, run_threads
 from gantry_sb3.wrappers.decision import RuleAdvisor
 
@@ -77,6 +84,7 @@ class Trainer:
         resume: bool = False,
         on_episode: Callable[[int, dict[str, Any]], None] | None = None,
         fault: Callable[[int, int], None] | None = None,
+        external: ExternalLink | None = None,
     ) -> None:
         self.cfg = cfg
         self.run_dir = run
@@ -91,6 +99,13 @@ class Trainer:
         self.resume = self.checkpoint is not None
         self.state: dict[str, Any] = dict(self.checkpoint.state) if self.checkpoint else {}
         self.start_episode = int(self.state.get("episode", 0))
+        self.external = external
+        if external is not None:
+            if cfg.training.sarl:
+                raise ConfigError("an external simulator trains per-agent views, not --sarl")
+            external.episodes_left = max(cfg.training.episodes - self.start_episode, 0)
+        self._external_lines: list[ExternalLine] = []
+        self._shared: list[SharedLine] = []
 
     # ---- building ---------------------------------------------------------------------------
     def _model(self, i: int, env: DummyVecEnv, **kw: Any) -> BaseAlgorithm:
@@ -118,6 +133,17 @@ class Trainer:
         """The guide rule's advisor for the views of one line (None: no guide rule)."""
         name = self.cfg.agent.guide_rule
         return None if name == "none" else RuleAdvisor.named(name)
+
+    def _shared_line(self) -> SharedLine:
+        """A line for views: the built-in one, or one fed by the external simulator."""
+        backend = None
+        if self.external is not None:
+            backend = ExternalLine(self.external, episodes=0 if self.cfg.training.mode ==
+                                   "alternating" else None)  # fmt: skip
+            self._external_lines.append(backend)
+        shared = SharedLine(self.cfg.line, self.cfg.env, seed=self._line_seed(), backend=backend)
+        self._shared.append(shared)
+        return shared
 
     def _line_seed(self) -> int:
         # A resumed run continues with fresh episode seeds, still fixed by the run's seed.
@@ -221,6 +247,12 @@ class Trainer:
     def request_stop(self) -> None:
         """Stop at the next decision of every agent (Ctrl-C)."""
         self._stop.set()
+        if self.external is not None:
+            # The agents wait for the twin, not at a decision: wake them. The views' lines are
+            # closed first, so the episode cut short is not recorded as one that ended.
+            for shared in self._shared:
+                shared.close()
+            self.external.close("training stopped")
 
     def run(self) -> EpisodeRecorder:
         torch.set_num_threads(1)  # tiny networks: threads only add contention
@@ -305,7 +337,7 @@ class Trainer:
     def _run_threaded(self) -> EpisodeRecorder:
         cfg = self.cfg
         n = len(cfg.line.loaders)
-        shared = SharedLine(cfg.line, cfg.env, seed=self._line_seed())
+        shared = self._shared_line()
         rule = self._rule()  # one for the line: its reservations coordinate the loaders
         views = [AgentView(shared, i, rule) for i in range(n)]
         envs = [_vec(v) for v in views]
@@ -359,7 +391,7 @@ class Trainer:
         t = cfg.training
         n = len(cfg.line.loaders)
         # One line per agent: agent i's view, the other loaders played by the other models.
-        lines = [SharedLine(cfg.line, cfg.env, seed=self._line_seed()) for _ in range(n)]
+        lines = [self._shared_line() for _ in range(n)]
         views = [AgentView(lines[i], i, self._rule()) for i in range(n)]
         envs = [_vec(v) for v in views]
         models = [self._model(i, envs[i]) for i in range(n)]
@@ -383,6 +415,8 @@ class Trainer:
                 cb = callbacks[i]
                 cb.episode = recorder.episode
                 cb.should_stop = lambda end=end: self._stop.is_set() or recorder.episode >= end
+                if self._external_lines:
+                    self._external_turn(self._external_lines[i], end - recorder.episode)
                 # Never reset the step count: each turn continues the agent's own learning.
                 self._learn(models[i], cb, fresh=False)
                 if recorder.episode >= end:
@@ -392,3 +426,9 @@ class Trainer:
         except OSError as exc:  # written outside the recorder (SB3's TensorBoard log)
             error = (str(self.run_dir.tensorboard), exc)
         return self._finish(recorder, {"turn": turn}, error=error)
+
+    @staticmethod
+    def _external_turn(line: ExternalLine, episodes: int) -> None:
+        """Agent's turn on an external line: the twin's next ``episodes`` episodes (the line
+        parked at the end of its previous turn goes on, see :mod:`gantry_sb3.sim.external`)."""
+        line.episodes_left = episodes
