@@ -418,3 +418,88 @@ def test_defaults_line_section_is_accepted(
     client, _, _ = served
     full = LineConfig(**SECTION).model_dump(mode="json")
     assert client.post("/v1/sim_start", json={"line": full}).status_code == 200
+
+
+# ---------------------------------------------------------------------------------- derivations
+class CheckingFifo(FifoController):
+    """FIFO on the external line that compares what the line derived with the twin's truth."""
+
+    def __init__(self, twin: Any) -> None:
+        super().__init__()
+        self.twin = twin
+        self.checked = 0
+
+    def decide(self, line: LineBackend, i: int) -> int:
+        twin = self.twin
+        assert line.time == twin.time
+        for s in range(1, line.n_stations - 1):
+            assert line.machine[s] == twin.machine[s]
+            if line.machine[s] == 2:  # finished: since when it waits (FIFO's job order)
+                assert line.ready_since[s] == twin.ready_since[s], s
+            if line.machine[s] == 1:  # processing: its planned end
+                assert line.expected_finish[s] == twin.expected_finish[s], s
+        assert line.ready_since[0] == twin.ready_since[0] or twin.ci_count == 0
+        for j in range(line.n_loaders):
+            assert line.blocked_by(j) == twin.blocked_by(j)
+            assert line.is_blocking(j) == twin.is_blocking(j)
+            assert line.gripper(j) == twin.gripper(j)
+            if twin.loader_kind(j) != 0:  # not driving: what it occupies is its station
+                assert line.occupied(j) == twin.occupied(j)
+        ours, theirs = line.completion[i], twin.completion[i]
+        assert ours._replace(blocked=False) == theirs._replace(blocked=False)
+        self.checked += 1
+        return super().decide(line, i)
+
+
+def test_what_state_lacks_is_derived_as_the_built_in_line_has_it() -> None:
+    """A twin sending only the contract's fields (no optional ones): the derived ready times,
+    planned ends, blocking and completions are the built-in line's, so FIFO plays the same."""
+    from gantry_sb3.bridge.client import _KIND, _MACHINE, _OUTCOME
+    from gantry_sb3.sim import Line
+    from gantry_sb3.sim.backend import RewardType
+    from gantry_sb3.sim.external import EndRequest, QueryRequest
+
+    twin = Line(LINE, 3)
+    link = ExternalLink(LINE, timeout=5)
+    fifo = CheckingFifo(twin)
+    thread = threading.Thread(target=serve_episodes, args=(link, fifo), daemon=True)
+    thread.start()
+
+    def call(submit: Any) -> Any:
+        box: list[Any] = []
+        done = threading.Event()
+        submit(lambda value: (box.append(value), done.set()))
+        assert done.wait(5)
+        assert not isinstance(box[0], Exception), box[0]
+        return box[0]
+
+    names = twin.station_names
+    episode = call(lambda reply: link.start(LINE, 3, reply))
+    while (i := twin.next_request(1200.0)) >= 0:
+        c = twin.completion[i]
+        loaders = [
+            {"station": names[twin.loader_pos(j)], "action": _KIND[twin.loader_kind(j)],
+             "target": names[twin.loader_target(j)] if twin.loader_kind(j) == 0 else None,
+             "blocked": twin.loader_blocked(j),
+             "gripper": None if twin.gripper(j) < 0 else (
+                 "finished" if twin.gripper(j) == twin.n_steps else twin.gripper(j) + 1)}
+            for j in range(twin.n_loaders)
+        ]  # fmt: skip
+        machines = {names[s]: _MACHINE[twin.machine[s]] for s in range(1, twin.n_stations - 1)}
+        state = link.reader.state(loaders, machines, twin.ci_count)
+        outcome = RewardType.NONE if c.action < 0 else c.reward_type
+        assert _OUTCOME[outcome]
+        answer = call(
+            lambda reply, i=i, c=c, state=state, outcome=outcome: link.query(
+                QueryRequest(episode.episode, i, twin.time, outcome, c.step, state, reply)
+            )
+        )
+        twin.apply(i, answer.action)
+    ended = call(
+        lambda reply: link.end(EndRequest(episode.episode, twin.time, twin.finished, reply))
+    )
+    link.close()
+    thread.join(5)
+    reference = Line(LINE, 3).run(FifoController(), 1200.0)
+    assert fifo.checked > 500
+    assert ended.throughput_per_hour == reference.throughput_per_hour > 0

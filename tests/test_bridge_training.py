@@ -28,8 +28,8 @@ from gantry_sb3.sim.external import ExternalLink
 # Small, but with gradient steps, ε decay, validations, checkpoints and (alternating) several
 # turns, so that every path the bridge touches is compared.
 SMALL = {
-    "env": {"episode_minutes": 1.5},
-    "agent": {"learning_starts": 150, "buffer_size": 5000, "epsilon_decay": 0.9},
+    "env": {"episode_minutes": 1.0},
+    "agent": {"learning_starts": 120, "buffer_size": 5000, "epsilon_decay": 0.9},
     "training": {
         "episodes": 20,
         "seed": 5,

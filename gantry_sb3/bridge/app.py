@@ -151,7 +151,7 @@ def create_app(link: ExternalLink, token: str | None = None) -> FastAPI:
 
     def _state(st: LineStateBody) -> LineState:
         return reader.state(
-            [ls.model_dump() for ls in st.loaders],
+            [ls.__dict__ for ls in st.loaders],
             st.machines,
             st.conveyor_in.queue,
             st.expected_finish,

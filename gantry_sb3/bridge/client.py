@@ -15,6 +15,7 @@ episode uses the seed the server offers (the in-process training's sequence).
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from dataclasses import dataclass
@@ -67,8 +68,12 @@ class BuiltinLineClient:
         self.section = (
             line_section if line_section is not None else self.config.model_dump(mode="json")
         )
-        headers = {"Authorization": f"Bearer {token}"} if token else {}
-        self.http = httpx.Client(base_url=url.rstrip("/"), headers=headers, timeout=timeout)
+        headers = {"Content-Type": "application/json"}
+        if token:
+            headers["Authorization"] = f"Bearer {token}"
+        self.http = httpx.Client(headers=headers, timeout=timeout)
+        self._base = url.rstrip("/")
+        self._urls: dict[str, httpx.URL] = {}  # parsed once: httpx parses a str on every call
         self.line = Line(self.config, 0)
         names = self.line.station_names
         self._names = names
@@ -84,8 +89,11 @@ class BuiltinLineClient:
         self.close()
 
     def post(self, route: str, body: dict[str, Any]) -> dict[str, Any]:
+        url = self._urls.get(route)
+        if url is None:
+            url = self._urls[route] = httpx.URL(self._base + route)
         try:
-            r = self.http.post(route, json=body)
+            r = self.http.post(url, content=json.dumps(body).encode())
         except httpx.HTTPError as exc:
             raise ClientError(f"{route}: {exc}") from None
         if r.status_code != 200:

@@ -298,9 +298,10 @@ class Trainer:
         if error is not None:
             raise TrainingIOError(self._io_message(*error)) from error[1]
         if not recorder.done:
+            listen = " --listen HOST:PORT" if self.external is not None else ""
             raise TrainingInterrupted(
                 f"stopped after episode {recorder.episode}; resume with "
-                f"`gantry-sb3 train --resume {self.run_dir.root}`"
+                f"`gantry-sb3 train --resume {self.run_dir.root}{listen}`"
             )
         return recorder
 

@@ -510,6 +510,16 @@ class ExternalLink:
             self._forget(episode, f"dropped after {self.timeout:g} s without a request")
             return True
 
+    def abandon(self, episode: str, why: str) -> None:
+        """Forget ``episode`` now; its queued requests are answered UnknownEpisodeError."""
+        with self._cond:
+            queued = [r for r in self._inbox if getattr(r, "episode", None) == episode]
+            for r in queued:
+                self._inbox.remove(r)
+            self._forget(episode, why)
+        for r in queued:
+            r.reply(UnknownEpisodeError(f"unknown episode {episode!r} ({why})"))
+
     def finish(self, episode: str) -> bool:
         """The episode ended by sim_end; whether the server takes another one."""
         with self._cond:
@@ -605,6 +615,10 @@ class ExternalLine:
         """Start an episode: the twin's next ``sim_start`` (with ``seed`` offered to it), or,
         with no episode left to run, a parked one (see the module docstring)."""
         self._seeds.append(seed)
+        if self._mode == _RUNNING and self.episode_id is not None:
+            # Reset in the middle of the twin's episode: it cannot go on, so the link forgets
+            # it (the twin's next request is 404 and it may start anew).
+            self.link.abandon(self.episode_id, "abandoned by the server (its learners restarted)")
         self._clear(self.config)
         self.episode_id = None
         self.dropped = False
