@@ -14,9 +14,9 @@ checkpoint at episode 0, before its first step, so a run killed at any moment ca
 
 With an external simulator (``external``, an :class:`~gantry_sb3.sim.external.ExternalLink`
 that a transport feeds) the views' lines are :class:`~gantry_sb3.sim.external.ExternalLine`
-objects and everything else is the same: the budget counts the twin's ``sim_end`` calls (a dropped
-episode is truncated and not counted); in the alternating mode each agent's line runs the twin's
-episodes of its turn and is parked between turns (see that module).
+objects and everything else is the same: the budget counts the twin's ``sim_end`` calls (a
+dropped episode is truncated and not counted); in the alternating mode each agent's line runs
+the twin's episodes of its turn and is parked between turns (see that module).
 """
 
 from __future__ import annotations
@@ -138,8 +138,9 @@ class Trainer:
         """A line for views: the built-in one, or one fed by the external simulator."""
         backend = None
         if self.external is not None:
-            backend = ExternalLine(self.external, episodes=0 if self.cfg.training.mode ==
-                                   "alternating" else None)  # fmt: skip
+            # Alternating: a line runs only its agent's turns (set per turn); else the budget.
+            alternating = self.cfg.training.mode == "alternating"
+            backend = ExternalLine(self.external, episodes=0 if alternating else None)
             self._external_lines.append(backend)
         shared = SharedLine(self.cfg.line, self.cfg.env, seed=self._line_seed(), backend=backend)
         self._shared.append(shared)
