@@ -12,6 +12,7 @@ no answer within the timeout.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import secrets
 from collections.abc import Callable
 from typing import Any
@@ -134,7 +135,9 @@ def create_app(link: ExternalLink, token: str | None = None) -> FastAPI:
                 future.set_result(value)
 
         def reply(value: Any) -> None:  # called in the line's thread
-            loop.call_soon_threadsafe(settle, value)
+            # RuntimeError: the server's loop has stopped, nobody waits for this answer.
+            with contextlib.suppress(RuntimeError):
+                loop.call_soon_threadsafe(settle, value)
 
         submit(reply)
         try:
