@@ -7,8 +7,6 @@ modes and on resume; an abandoned episode is dropped without a trace in the metr
 from __future__ import annotations
 
 import csv
-import subprocess
-import sys
 import threading
 import time
 from collections.abc import Callable
@@ -168,29 +166,30 @@ def test_an_abandoned_episode_is_dropped_and_training_goes_on(tmp_path: Path) ->
 
 
 def test_train_listen_from_the_command_line(tmp_path: Path) -> None:
-    """`train --listen` prints where it listens; the built-in client trains it to the end."""
-    cmd = [sys.executable, "-m", "gantry_sb3", "train", "--agents", "2", "--episodes", "2",
-           "--episode-minutes", "1", "--no-progress", "--run-dir", str(tmp_path / "run"),
-           "--listen", "127.0.0.1:0"]  # fmt: skip
-    with subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) as p:
-        assert p.stdout is not None
-        url = None
-        for line in p.stdout:
-            if line.startswith("listening on "):
-                url = line.split()[2]
-                break
-        assert url is not None, p.stderr.read() if p.stderr else ""
-        client = subprocess.run(
-            [sys.executable, "-m", "gantry_sb3.bridge.client", "--url", url, "--wait", "30"],
-            capture_output=True,
-            text=True,
-            timeout=120,
-        )
-        out, err = p.communicate(timeout=120)
-    assert client.returncode == 0, client.stderr
-    assert client.stdout.count("episode ") == 2
-    assert p.returncode == 0, err
-    assert "done: 2 episodes" in out
+    """`train --listen` serves the contract; the client entry (`python -m ...bridge.client`)
+    trains it to the end. The command runs in a thread here (torch is loaded already)."""
+    import socket
+
+    from typer.testing import CliRunner
+
+    from gantry_sb3.bridge.client import main as client_main
+    from gantry_sb3.cli.app import app
+
+    with socket.socket() as s:  # a free port for the command to bind
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    cmd = ["train", "--agents", "2", "--episodes", "2", "--episode-minutes", "1", "--no-progress",
+           "--run-dir", str(tmp_path / "run"), "--listen", f"127.0.0.1:{port}"]  # fmt: skip
+    result: list[Any] = []
+    command = threading.Thread(target=lambda: result.append(CliRunner().invoke(app, cmd)))
+    command.start()
+    code = client_main(["--url", f"http://127.0.0.1:{port}", "--wait", "60"])
+    command.join(120)
+    assert code == 0
+    r = result[0]
+    assert r.exit_code == 0, r.output
+    assert f"listening on http://127.0.0.1:{port}" in r.output
+    assert "done: 2 episodes" in r.output
     assert len(rows(RunDirectory(tmp_path / "run"))) == 2
 
 
