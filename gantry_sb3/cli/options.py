@@ -104,3 +104,20 @@ def write_trace(path: Path, record: Callable[..., T], *args: Any, **kwargs: Any)
         return record(*args, **kwargs)
     except OSError as exc:
         fail(f"cannot write trace {path}: {exc.strerror or exc}")
+
+
+def listen_address(listen: str, token: str | None, what: str) -> tuple[str, int]:
+    """The checked --listen address of ``what`` (before anything is written); needs [bridge]."""
+    try:
+        import fastapi  # noqa: F401
+        import uvicorn  # noqa: F401
+    except ImportError as exc:
+        fail(f"{what} needs the bridge extra ({exc.name} is missing): pip install -e '.[bridge]'")
+    from gantry_sb3.bridge.server import ListenError, check_exposure, parse_listen
+
+    try:
+        host, port = parse_listen(listen)
+        check_exposure(host, token)
+    except ListenError as exc:
+        fail(str(exc))
+    return host, port

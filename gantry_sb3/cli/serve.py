@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
-from gantry_sb3.cli.options import Which, fail
+from gantry_sb3.cli.options import Which, fail, listen_address
 from gantry_sb3.config.files import ConfigError
 
 if TYPE_CHECKING:
@@ -35,22 +35,13 @@ def serve_command(
     ] = 60.0,
 ) -> None:
     """Answer an external simulator's queries with a trained run's models (greedy, masked)."""
-    try:
-        import fastapi  # noqa: F401
-        import uvicorn  # noqa: F401
-    except ImportError as exc:
-        fail(f"serve needs the bridge extra ({exc.name} is missing): pip install -e '.[bridge]'")
-    from gantry_sb3.bridge.server import ListenError, bind, check_exposure, parse_listen
+    host, port = listen_address(listen, token, "serve")
+    from gantry_sb3.bridge.server import ListenError, bind
     from gantry_sb3.config.run import run_config_from_file
     from gantry_sb3.learning.evaluation import check_spaces, load_agent
     from gantry_sb3.learning.rundir import RunDirectory
     from gantry_sb3.sim.external import BridgeError, check_supported
 
-    try:
-        host, port = parse_listen(listen)
-        check_exposure(host, token)
-    except ListenError as exc:
-        fail(str(exc))
     try:
         run = RunDirectory(run_dir)
         if not run.config_path.is_file():

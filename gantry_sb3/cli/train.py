@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Annotated, get_args
 
 import typer
 
-from gantry_sb3.cli.options import ConfigOpt, PresetOpt, choice_enum, fail
+from gantry_sb3.cli.options import ConfigOpt, PresetOpt, choice_enum, fail, listen_address
 from gantry_sb3.config.files import ConfigError
 from gantry_sb3.config.run import AgentConfig, TrainingConfig
 from gantry_sb3.config.train_options import TrainOptions
@@ -96,7 +96,7 @@ def train_command(
         save_replay=save_replay,
         overwrite=overwrite,
     )
-    address = _listen_address(listen, token) if listen is not None else None
+    address = listen_address(listen, token, "--listen") if listen is not None else None
     if listen is None and token is not None:
         fail("--token needs --listen")
     try:
@@ -123,23 +123,6 @@ def train_command(
         fail(str(exc))
     listening = (sock, token, timeout) if sock is not None else None
     _train(cfg, run, resume=resume is not None, progress=progress, listening=listening)
-
-
-def _listen_address(listen: str, token: str | None) -> tuple[str, int]:
-    """The checked --listen address (before anything is written); needs the [bridge] extra."""
-    try:
-        import fastapi  # noqa: F401
-        import uvicorn  # noqa: F401
-    except ImportError as exc:
-        fail(f"--listen needs the bridge extra ({exc.name} is missing): pip install -e '.[bridge]'")
-    from gantry_sb3.bridge.server import ListenError, check_exposure, parse_listen
-
-    try:
-        host, port = parse_listen(listen)
-        check_exposure(host, token)
-    except ListenError as exc:
-        fail(str(exc))
-    return host, port
 
 
 def _bind(host: str, port: int) -> socket.socket:
