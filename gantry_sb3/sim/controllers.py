@@ -101,16 +101,17 @@ class FifoController:
         if g >= 0:
             self._src[i] = -1
             dst = self._dst[i]
-            p = line.gripper_product(i) if self._products else 0
+            products = self._products
             ok = dst >= 0 and (
                 (g == line.n_steps and dst == line.n_stations - 1)
                 or (
                     line.station_step[dst] == g
                     and line.machine[dst] == EMPTY
-                    and self._accepts[p][dst]
+                    and (not products or self._accepts[line.gripper_product(i)][dst])
                 )
             )
             if not ok:
+                p = line.gripper_product(i) if products else 0
                 self._dst[i] = -1
                 dst = self._free_destination(line, i, g, pos, p)
                 if dst < 0:
@@ -201,7 +202,7 @@ class FifoController:
         best = best_dst = -1
         best_t = math.inf
         if lo == 0 and line.ci_count > 0 and 0 not in others:
-            nxt, p = self._next(line, 0)
+            nxt, p = self._next(line, 0) if self._products else (0, 0)
             dst = self._free_destination(line, i, nxt, 0, p)
             if dst >= 0:
                 best, best_dst, best_t = 0, dst, ready[0]
@@ -211,8 +212,11 @@ class FifoController:
         for s in range(max(lo, 1), min(hi, line.n_stations - 2) + 1):
             # A job no older than the best so far cannot win: its destination is not needed.
             if machine[s] == FINISHED and ready[s] < best_t and s not in others:
-                nxt, p = self._next(line, s) if products else (step[s] + 1, 0)
-                dst = self._free_destination(line, i, nxt, s, p)
+                if products:
+                    nxt, p = self._next(line, s)
+                    dst = self._free_destination(line, i, nxt, s, p)
+                else:
+                    dst = self._free_destination(line, i, step[s] + 1, s)
                 if dst >= 0:
                     best, best_dst, best_t = s, dst, ready[s]
         return best, best_dst
@@ -256,7 +260,7 @@ class HeuristicController(FifoController):
         for s in range(max(lo, 1), min(hi, line.n_stations - 2) + 1):
             if line.machine[s] != PROCESSING or s in others:
                 continue
-            nxt, p = self._next(line, s)
+            nxt, p = self._next(line, s) if self._products else (line.station_step[s] + 1, 0)
             if self._free_destination(line, i, nxt, s, p) < 0 and nxt != line.n_steps:
                 continue
             if line.expected_finish[s] < best_t:

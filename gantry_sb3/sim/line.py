@@ -92,8 +92,8 @@ _tuple_new = tuple.__new__  # builds a Completion without its Python-level __new
 # Set in __init__ and never changed: a clone shares them.
 _LAYOUT_ATTRIBUTES = frozenset(
     ("config", "layout", "station_names", "station_step", "step_stations", "_position", "areas",
-     "actions", "_proc_time", "_travel", "_next_step", "_accepts", "_proc_by_product", "_cycle",
-     "_share_cum")
+     "actions", "_proc_time", "_travel", "_legs", "_next_step", "_accepts", "_proc_by_product",
+     "_cycle", "_share_cum")
 )  # fmt: skip
 
 
@@ -201,6 +201,7 @@ class Line:
         self._position = layout.position  # the layout's own list, read by the motion code
         self._travel = layout.travel
         self._leg = layout.leg
+        self._legs = layout._legs  # its cache: a known leg without the call
         self._proc_time = [
             self.config.step_processing_times[k] if k >= 0 else 0.0 for k in self.station_step
         ]
@@ -696,7 +697,7 @@ class Line:
                     ld.rstep = self.station_step[s]
                 ld.gripper = -1
                 ld.grip_wp = -1
-                ld.product = -1
+                ld.product = -1  # (only read on lines with products)
         elif kind == WAIT:
             self._n_waiting -= 1
             if ld.blocking_wait or self.is_blocking(ld.index):
@@ -810,7 +811,7 @@ class Line:
         ld.dir = d
         ld.stop = stop
         ld.t_dep = t + overhead
-        leg = ld.leg = self._leg(ld.pos, stop)
+        leg = ld.leg = self._legs[ld.pos][stop] or self._leg(ld.pos, stop)
         arrival = ld.t_dep + leg[stop]
         if self.trace is not None:
             self.trace.move(t, ld.index, ld.pos, stop, ld.t_dep, arrival)
@@ -829,7 +830,7 @@ class Line:
             ld.moving = True
             ld.stop = stop
             ld.t_dep = now
-            leg = ld.leg = self._leg(ld.pos, stop)  # from rest: it stopped here
+            leg = ld.leg = self._legs[ld.pos][stop] or self._leg(ld.pos, stop)  # from rest
             arrival = now + leg[stop]
             if self.trace is not None:
                 self.trace.move(now, ld.index, ld.pos, stop, now, arrival)
