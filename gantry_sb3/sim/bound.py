@@ -599,7 +599,7 @@ def throughput_bound(config: LineConfig, episode_seconds: float = 7200.0) -> Thr
         step_machines = [b for b in m.machines if m.machine_step[b] == k]
         # Every part takes one of them; a part of any product costs at least the cheapest.
         count = sum(
-            m.machine_budget[b] / min(cost for (_p, c), cost in m.machine_cost.items() if c == b)
+            m.machine_budget[b] / min(cost for (_p, at), cost in m.machine_cost.items() if at == b)
             for b in step_machines
         )
         values.append(

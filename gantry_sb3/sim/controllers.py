@@ -150,7 +150,8 @@ class FifoController:
                     continue  # the neighbour reaches s without passing loader i
                 if not self._loadable(line, s) or self._can_serve(line, i, s):
                     continue
-                nxt, p = self._next(line, s)
+                plain = (line.station_step[s] + 1 if s else 0, 0)
+                nxt, p = self._next(line, s) if self._products else plain
                 if self._free_destination(line, j, nxt, s, p) < 0:
                     continue
                 away = min(s - 1, pos - 1) if side < 0 else max(s + 1, pos + 1)
@@ -160,8 +161,10 @@ class FifoController:
 
     def _can_serve(self, line: LineBackend, i: int, s: int) -> bool:
         """Whether loader i could carry the workpiece at station s on (source and a destination)."""
-        nxt, p = self._next(line, s)
-        return self._free_destination(line, i, nxt, s, p) >= 0
+        if self._products:
+            nxt, p = self._next(line, s)
+            return self._free_destination(line, i, nxt, s, p) >= 0
+        return self._free_destination(line, i, line.station_step[s] + 1 if s else 0, s) >= 0
 
     @staticmethod
     def _give_way(line: LineBackend, i: int, pos: int) -> int:
