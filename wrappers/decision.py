@@ -23,8 +23,13 @@ import numpy as np
 from gymnasium import spaces
 
 from gantry_sb3.config.env import EnvConfig
-from gantry_sb3.sim.backend import Completion, Controller, LineBackend, RewardType
-from gantry_sb3.sim.controllers import FifoController, HeuristicController
+from gantry_sb3.sim.backend import Completion, LineBackend, RewardType
+from gantry_sb3.wrappers.advice import (
+    HintedObservation,
+    RuleAdvisor,
+    advised_global_action,
+    advised_local_action,
+)
 from gantry_sb3.wrappers.info_keys import (
     ACTION_MASK,
     DURATION,
@@ -44,65 +49,6 @@ def throughput_per_hour(line: LineBackend) -> float:
     return line.finished * 3600.0 / t if t > 0 else 0.0
 
 
-# The hand-written rules a learner can be guided by, by the names of ``agent.guide_rule``.
-GUIDE_RULES: dict[str, type[FifoController]] = {
-    "fifo": FifoController,
-    "heuristic": HeuristicController,
-}
-
-
-class RuleAdvisor:
-    """A hand-written controller's decisions for the agents' loaders of one line: the rule's advice.
-
-    One advisor serves every view of a line (as one FIFO co-player serves all its loaders), so
-    the rule's job reservations coordinate the loaders as in a run where it plays them all. It
-    is asked at every decision of an advised loader, whether the agent then follows it or not,
-    and resets the controller once per episode: when the line's clock went back, or at the first
-    request of a loader it already advised since the last reset.
-    """
-
-    def __init__(self, controller: Controller) -> None:
-        self.controller = controller
-        self._advised: set[int] = set()  # loaders seen at their first request since the reset
-        self._time = 0.0
-
-    @classmethod
-    def named(cls, name: str) -> RuleAdvisor:
-        """The advisor of a rule of :data:`GUIDE_RULES` (``fifo``, ``heuristic``)."""
-        try:
-            return cls(GUIDE_RULES[name]())
-        except KeyError:
-            raise ValueError(f"unknown rule {name!r}; known: {', '.join(GUIDE_RULES)}") from None
-
-    def decide(self, line: LineBackend, loader: int) -> int:
-        """The rule's global action for ``loader``, which requests now."""
-        t = line.time
-        first = line.completion[loader].action < 0  # its first request of an episode
-        if t < self._time or not self._advised or (first and loader in self._advised):
-            self.controller.reset(line)
-            self._advised.clear()
-        if first:
-            self._advised.add(loader)
-        self._time = t
-        return self.controller.decide(line, loader)
-
-
-def drive_on_the_way(target: int, pos: int, allowed: np.ndarray, first: int) -> int:
-    """The allowed drive between station ``pos`` and ``target`` (excluded; ``target`` included
-    only if allowed) nearest to ``target``, as a station; -1 if none. ``allowed[s - first]``
-    says whether the drive to station ``s`` is allowed.
-
-    A rule drives straight to its target and relies on a neighbour in the way giving way once
-    it blocks the drive; the mask bars drives behind a neighbour, so within the mask the rule's
-    drive goes up to the neighbour (which then gives way, as the rule intends).
-    """
-    way = 1 if target > pos else -1
-    for s in range(target, pos, -way):
-        if 0 <= s - first < len(allowed) and allowed[s - first]:
-            return s
-    return -1
-
-
 class LoaderDecision:
     """Loader ``loader``'s decision on ``line``: rules, observation and penalty of its agent.
 
@@ -116,9 +62,42 @@ class LoaderDecision:
         self.loader = loader
         self.rules = ActionRules(line, loader, cfg.restrictions)
         self.actions: LocalActions = self.rules.actions
-        self.observation: Observation = make_observation(cfg.observation, line, loader)
+        self.observation: Observation | HintedObservation = make_observation(
+            cfg.observation, line, loader
+        )
+        if cfg.rule_hint:  # the rules' advice as features (see gantry_sb3.wrappers.advice)
+            hints = [RuleAdvisor.shared(line, name) for name in cfg.rule_hint]
+            self.observation = HintedObservation(
+                self.observation,
+                list(cfg.rule_hint),
+                self.actions.names,
+                lambda: self._refresh_and_advise(hints),
+            )
         self.penalty = float(cfg.penalty)
         self.rule: RuleAdvisor | None = None  # see advise()
+
+    def _refresh_and_advise(self, advisors: list[RuleAdvisor]) -> list[int]:
+        # The masks are refreshed here, also when a player builds the observation without
+        # asking for them. A hinted rule's action is always allowed: the restrictions may bar
+        # a move the rule makes (a drive behind a neighbour, which then gives way), and
+        # following the advice must be able to do what the rule does.
+        rules = self.rules
+        rules.update()
+        to_local = self.actions.to_local
+        advised = []
+        for advisor in advisors:
+            action = to_local(advisor.decide(self.line, self.loader))
+            if action >= 0:
+                rules.mask[action] = rules.explore[action] = True
+            advised.append(action)
+        return advised
+
+    def _advised(self, advisor: RuleAdvisor) -> int:
+        """The local action ``advisor`` gives this loader now, within the current mask."""
+        chosen = advisor.decide(self.line, self.loader)
+        return advised_local_action(
+            chosen, self.line, self.loader, self.actions.to_local, self.rules.mask
+        )
 
     def update(self) -> None:
         """Refresh the masks for the line's current state."""
@@ -126,7 +105,8 @@ class LoaderDecision:
 
     def observe(self) -> np.ndarray:
         """The observation of the line's current state; refreshes the masks too."""
-        self.rules.update()
+        if not isinstance(self.observation, HintedObservation):
+            self.rules.update()
         return self.observation.build()
 
     def action_mask(self) -> np.ndarray:
@@ -156,17 +136,7 @@ class LoaderDecision:
         one decision to the next."""
         if self.rule is None:
             return info
-        acts, mask = self.actions, self.rules.mask
-        chosen = self.rule.decide(self.line, self.loader)
-        action = acts.to_local(chosen)
-        if action < 0 or not mask[action]:
-            if chosen < self.line.n_stations:  # a drive
-                pos = self.line.loader_pos(self.loader)
-                station = drive_on_the_way(chosen, pos, mask[: acts.n_drives], acts.lo)
-                action = station - acts.lo if station >= 0 else acts.wait
-            else:
-                action = -1
-        info[RULE_ACTION] = action
+        info[RULE_ACTION] = self._advised(self.rule)
         return info
 
     def request_info(self, duration: float, done: Completion | None) -> dict[str, Any]:
@@ -221,10 +191,22 @@ class GlobalDecision:
         self._explore = np.zeros(acts.n, dtype=bool)
         self._loader = -1  # the requesting loader last observed
         self.rule: RuleAdvisor | None = None  # see advise()
+        # The rules' advice as features (see gantry_sb3.wrappers.advice), for the requester
+        self._hints = [RuleAdvisor.shared(line, name) for name in cfg.rule_hint]
+        self._hint = np.zeros(len(self._hints) * self.n_actions, dtype=np.float32)
+        self._hint_names = [f"{r} advises {a}" for r in cfg.rule_hint for a in self.action_names]
+        self.size += self._hint.size
+        self.space = spaces.Box(0.0, 1.0, (self.size,), dtype=np.float32)
+
+    def _advised(self, advisor: RuleAdvisor) -> int:
+        """The global action ``advisor`` gives the requesting loader, within the mask."""
+        chosen = advisor.decide(self.line, self._loader)
+        return advised_global_action(chosen, self.line, self._loader, self._mask)
 
     def describe(self) -> list[str]:
         """Observation feature names, in vector order."""
-        return [*self._state.describe(), *(f"request=L{i + 1}" for i in range(self.line.n_loaders))]
+        who = [f"request=L{i + 1}" for i in range(self.line.n_loaders)]
+        return [*self._state.describe(), *who, *self._hint_names]
 
     def observe(self, loader: int) -> np.ndarray:
         """The observation at ``loader``'s request (-1: nobody requests); refreshes the masks."""
@@ -240,7 +222,16 @@ class GlobalDecision:
             e[idx] = rules.explore
         else:
             m[self._wait] = e[self._wait] = True
-        return np.concatenate((self._state.build(), self._who[loader]))
+        if not self._hints:
+            return np.concatenate((self._state.build(), self._who[loader]))
+        hint = self._hint
+        hint.fill(0.0)
+        if loader >= 0:  # the advised actions are allowed, as in LoaderDecision
+            for k, advisor in enumerate(self._hints):
+                action = advisor.decide(self.line, loader)
+                m[action] = e[action] = True
+                hint[k * self.n_actions + action] = 1.0
+        return np.concatenate((self._state.build(), self._who[loader], hint))
 
     def action_mask(self) -> np.ndarray:
         """Allowed global actions of the requesting loader (a copy)."""
@@ -259,16 +250,7 @@ class GlobalDecision:
         requests. Once per request, after :meth:`observe`."""
         if self.rule is None or self._loader < 0:
             return info
-        line, mask = self.line, self._mask
-        action = self.rule.decide(line, self._loader)
-        if not mask[action]:
-            if action < line.n_stations:  # a drive
-                pos = line.loader_pos(self._loader)
-                station = drive_on_the_way(action, pos, mask[: line.n_stations], 0)
-                action = station if station >= 0 else self._wait
-            else:
-                action = -1
-        info[RULE_ACTION] = action
+        info[RULE_ACTION] = self._advised(self.rule)
         return info
 
     def mask_info(self, info: dict[str, Any]) -> dict[str, Any]:

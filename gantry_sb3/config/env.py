@@ -9,7 +9,14 @@ from __future__ import annotations
 from enum import IntEnum
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, NonNegativeFloat, PositiveFloat, field_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    NonNegativeFloat,
+    PositiveFloat,
+    field_validator,
+)
 
 
 class Restriction(IntEnum):
@@ -78,9 +85,21 @@ class EnvConfig(BaseModel):
 
     episode_minutes: PositiveFloat = 20.0
     observation: Literal["local", "global", "anticipating"] = "local"
+    rule_hint: tuple[Literal["fifo", "heuristic"], ...] = Field(
+        default=(),
+        description="rules whose advised action (one-hot, per rule) follows the observation: "
+        "the agent sees what FIFO or the heuristic would do now; (): the study's observation",
+    )
     penalty: NonNegativeFloat = 100.0
     rewards: RewardConfig = RewardConfig()
     restrictions: RestrictionConfig = RestrictionConfig()
+
+    @field_validator("rule_hint")
+    @classmethod
+    def _distinct_rules(cls, v: tuple[str, ...]) -> tuple[str, ...]:
+        if len(set(v)) != len(v):
+            raise ValueError(f"rule_hint names a rule twice: {list(v)}")
+        return v
 
     @property
     def episode_seconds(self) -> float:
