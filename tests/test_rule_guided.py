@@ -486,6 +486,32 @@ def test_margin_loss_annealing_reaches_zero() -> None:
     assert all(a >= b for a, b in itertools.pairwise(weights))
 
 
+def test_margin_loss_annealing_ends_at_its_final_weight() -> None:
+    guidance = RuleGuidance(
+        warmup=True, margin_loss_weight=1.0, margin_loss_final=0.25, margin_anneal_episodes=100
+    )
+    assert guidance.margin_weight(0) == 1.0
+    assert guidance.margin_weight(50) == pytest.approx(0.625)
+    assert guidance.margin_weight(100) == guidance.margin_weight(10_000) == 0.25
+
+
+@pytest.mark.parametrize("steps", [0, 300])
+def test_pretraining_steps_come_once_when_training_begins(steps: int) -> None:
+    # No cadence and no episode-end steps: every update is a pre-training step
+    model = guided(
+        RuleEnv(length=100),
+        RuleGuidance(warmup=True, margin_loss_weight=1.0, pretrain_steps=steps),
+        learning_starts=500,
+        **NO_TRAINING,
+    )
+    model.learn(500)
+    assert model._n_updates == 0  # still in the warm-up
+    model.learn(300, reset_num_timesteps=False)
+    assert model._n_updates == steps
+    model.learn(300, reset_num_timesteps=False)
+    assert model._n_updates == steps  # once only
+
+
 def test_margin_loss_teaches_the_rules_action_and_stops_when_annealed() -> None:
     """Trained on demonstrations with a zero reward, the margin loss alone makes the greedy
     choice the rule's; once annealed, training logs no margin loss."""
@@ -567,8 +593,14 @@ def test_unguided_model_is_the_studys() -> None:
 @pytest.mark.parametrize(
     ("agent", "message"),
     [
-        ({"rule_share": 0.2}, "rule_share and margin_loss_weight need a guide_rule"),
-        ({"margin_loss_weight": 1.0}, "rule_share and margin_loss_weight need a guide_rule"),
+        (
+            {"rule_share": 0.2},
+            "rule_share, margin_loss_weight and pretrain_steps need a guide_rule",
+        ),
+        (
+            {"margin_loss_weight": 1.0},
+            "rule_share, margin_loss_weight and pretrain_steps need a guide_rule",
+        ),
         ({"guide_rule": "fifo", "algo": "maskable-ppo"}, "guide_rule needs algo dqn"),
         (
             {"guide_rule": "fifo", "rule_warmup": False, "margin_loss_weight": 1.0},
@@ -576,6 +608,11 @@ def test_unguided_model_is_the_studys() -> None:
         ),
         ({"guide_rule": "fifo", "rule_share": 1.5}, "rule_share"),
         ({"guide_rule": "planner"}, "guide_rule"),
+        ({"pretrain_steps": 100}, "pretrain_steps need a guide_rule"),
+        (
+            {"guide_rule": "fifo", "margin_loss_weight": 0.5, "margin_loss_final": 1.0},
+            "margin_loss_final must be at most margin_loss_weight",
+        ),
     ],
 )
 def test_config_refuses_guidance_that_cannot_work(agent: dict[str, Any], message: str) -> None:
@@ -594,6 +631,8 @@ def test_config_options_are_documented() -> None:
         "margin_loss_weight",
         "margin",
         "margin_anneal_episodes",
+        "margin_loss_final",
+        "pretrain_steps",
     ):
         assert fields[name].description, name
 
@@ -639,3 +678,18 @@ def test_guided_run_resumes_from_its_checkpoint(tmp_path: Path, sarl: bool) -> N
     demos = buf.demo_actions[: buf.pos, 0]
     assert (demos >= 0).sum() > 100  # the warm-up's and the rule share's
     np.testing.assert_array_equal(demos[demos >= 0], buf.actions[: buf.pos, 0, 0][demos >= 0])
+
+
+@pytest.mark.parametrize(
+    ("preset", "rule"), [("products-three-loaders", "fifo"), ("exp2-kinematic", "heuristic")]
+)
+def test_auto_guide_rule_is_the_better_rule_on_the_line(preset: str, rule: str) -> None:
+    from gantry_sb3.learning.evaluation import better_rule, run_episodes
+
+    line = load_run_config(preset=preset).line
+    assert better_rule(line, 3, 1.0, 1000) == rule
+    scores = {
+        name: run_episodes(line, RULES[name](), 3, 1.0, 1000).throughput_per_hour.mean
+        for name in RULES
+    }
+    assert scores[rule] > min(scores.values())

@@ -270,6 +270,8 @@ def _train(
             f"training {what}, {cfg.agent.algo}, {t.episodes} episodes of "
             f"{cfg.env.episode_minutes:g} min -> {run.root}"
         )
+        if cfg.agent.guide_rule == "auto":
+            typer.echo(f"guide_rule auto: {trainer.guide_rule} (the better rule on validation)")
         try:
             with bar:
                 bar.update(task, completed=trainer.start_episode)

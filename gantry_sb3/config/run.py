@@ -63,11 +63,11 @@ class AgentConfig(_Strict):
     double_q: bool = Field(
         default=False, description="dqn: Double DQN targets with the penalty mask (not the study's)"
     )
-    guide_rule: Literal["none", "fifo", "heuristic"] = Field(
+    guide_rule: Literal["none", "fifo", "heuristic", "auto"] = Field(
         default="none",
         description="dqn: a hand-written rule whose decisions guide learning (the env then asks "
-        "it at every decision): the warm-up, rule_share and the margin loss below; none: the "
-        "study's DQN",
+        "it at every decision): the warm-up, rule_share and the margin loss below; auto: the "
+        "rule with the higher throughput on the line's validation episodes; none: the study's DQN",
     )
     rule_warmup: bool = Field(
         default=True,
@@ -99,8 +99,18 @@ class AgentConfig(_Strict):
     )
     margin_anneal_episodes: PositiveInt = Field(
         default=200,
-        description="the margin loss's weight falls linearly to 0 over this many episodes once "
-        "training has begun",
+        description="the margin loss's weight falls linearly to margin_loss_final over this many "
+        "episodes once training has begun",
+    )
+    margin_loss_final: NonNegativeFloat = Field(
+        default=0.0,
+        description="the margin loss's weight after the annealing (DQfD keeps it: the rule's "
+        "transitions go on anchoring Q while they are in the buffer); at most margin_loss_weight",
+    )
+    pretrain_steps: NonNegativeInt = Field(
+        default=0,
+        description="with a guide_rule: gradient steps on the warm-up's transitions alone when "
+        "learning_starts is reached, before the first learned action (DQfD's pre-training)",
     )
     ppo_learning_rate: PositiveFloat = 3e-4
     ppo_n_steps: PositiveInt = 1024
@@ -108,9 +118,13 @@ class AgentConfig(_Strict):
 
     @model_validator(mode="after")
     def _check_rule_guidance(self) -> AgentConfig:
+        if self.margin_loss_final > self.margin_loss_weight:
+            raise ValueError("margin_loss_final must be at most margin_loss_weight")
         if self.guide_rule == "none":
-            if self.rule_share > 0 or self.margin_loss_weight > 0:
-                raise ValueError("rule_share and margin_loss_weight need a guide_rule")
+            if self.rule_share > 0 or self.margin_loss_weight > 0 or self.pretrain_steps > 0:
+                raise ValueError(
+                    "rule_share, margin_loss_weight and pretrain_steps need a guide_rule"
+                )
             return self
         if self.algo != "dqn":
             raise ValueError(f"guide_rule needs algo dqn, not {self.algo}")

@@ -14,8 +14,10 @@ The env sends the rule's action for each decision state (info key ``RULE_ACTION`
    J_E = max_a [Q(s, a) + l(a_E, a)] − Q(s, a_E), with l = ``margin`` for a ≠ a_E and 0 for
    a = a_E, the max only over the actions allowed in s. It is 0 exactly when Q(s, a_E) leads
    every other allowed action by at least the margin. Its weight falls linearly from
-   ``margin_loss_weight`` to 0 over ``margin_anneal_episodes`` episodes once training has
-   begun.
+   ``margin_loss_weight`` to ``margin_loss_final`` over ``margin_anneal_episodes`` episodes
+   once training has begun.
+4. Pre-training (DQfD's): ``pretrain_steps`` gradient steps on the warm-up's transitions
+   alone, when training begins, before the first learned action.
 
 A transition is a *demonstration* when the rule chose its action (1. or 2.), not when a greedy
 or random action merely coincides with the rule's; the replay buffer keeps the demonstrated
@@ -55,6 +57,8 @@ class RuleGuidance:
     margin_loss_weight: float = 0.0
     margin: float = 0.8
     margin_anneal_episodes: int = 200
+    margin_loss_final: float = 0.0
+    pretrain_steps: int = 0
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.share <= 1.0:
@@ -65,6 +69,10 @@ class RuleGuidance:
             raise ValueError("margin_loss_weight and margin must be >= 0")
         if self.margin_anneal_episodes < 1:
             raise ValueError("margin_anneal_episodes must be >= 1")
+        if not 0 <= self.margin_loss_final <= self.margin_loss_weight:
+            raise ValueError("margin_loss_final must be in [0, margin_loss_weight]")
+        if self.pretrain_steps < 0:
+            raise ValueError("pretrain_steps must be >= 0")
 
     @property
     def active(self) -> bool:
@@ -81,10 +89,11 @@ class RuleGuidance:
         return self.share * self.share_decay**training_episodes
 
     def margin_weight(self, training_episodes: int) -> float:
-        """The margin loss's weight after ``training_episodes`` episodes of training (0 from
-        ``margin_anneal_episodes`` on)."""
+        """The margin loss's weight after ``training_episodes`` episodes of training
+        (``margin_loss_final`` from ``margin_anneal_episodes`` on)."""
         left = 1.0 - training_episodes / self.margin_anneal_episodes
-        return self.margin_loss_weight * left if left > 0 else 0.0
+        final = self.margin_loss_final
+        return final + (self.margin_loss_weight - final) * left if left > 0 else final
 
 
 def rule_guided_actions(

@@ -495,6 +495,7 @@ class MaskedDQN(DQN):
         self.rule_guidance = rule_guidance if rule_guidance is not None else RuleGuidance()
         # Episodes ended since training began: the clock of the rule share and the margin weight
         self._training_episodes = 0
+        self._pretrained = False  # the pre-training steps are owed (once, when training begins)
         # The rule's action in the current / next state per env (None: not guided), and which
         # of the actions just sampled the rule chose
         self._rule_actions: np.ndarray | None = None
@@ -849,6 +850,11 @@ class MaskedDQN(DQN):
                 self._sync_target()
 
         if self.num_timesteps > self.learning_starts:  # training has begun (as in SB3's learn)
+            if not self._pretrained:
+                # DQfD's pre-training: the buffer holds the warm-up alone, so these steps learn
+                # from it before the first learned action
+                self._pretrained = True
+                self._due_gradient_steps += self.rule_guidance.pretrain_steps
             self._training_episodes += n_done
             if self.gradient_step_prob is not None:
                 p = self.gradient_step_prob

@@ -82,6 +82,18 @@ def run_episodes(
     )
 
 
+def better_rule(line_config: LineConfig, episodes: int, hours: float, seed: int) -> str:
+    """The name of the guide rule (``fifo``, ``heuristic``) of higher mean throughput on these
+    episodes; FIFO on a tie."""
+    from gantry_sb3.wrappers.advice import GUIDE_RULES
+
+    scores = {
+        name: run_episodes(line_config, rule(), episodes, hours, seed).throughput_per_hour.mean
+        for name, rule in GUIDE_RULES.items()
+    }
+    return max(scores, key=lambda name: scores[name])  # the first, fifo, on a tie
+
+
 def evaluate_models(
     models: Sequence[Any],
     line_config: LineConfig,

@@ -107,6 +107,8 @@ def rule_guidance(agent: AgentConfig) -> RuleGuidance | None:
         margin_loss_weight=agent.margin_loss_weight,
         margin=agent.margin,
         margin_anneal_episodes=agent.margin_anneal_episodes,
+        margin_loss_final=agent.margin_loss_final,
+        pretrain_steps=agent.pretrain_steps,
     )
 
 

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import filecmp
+import functools
 import shutil
 import threading
 import traceback
@@ -131,8 +132,22 @@ class Trainer:
 
     def _rule(self) -> RuleAdvisor | None:
         """The guide rule's advisor for the views of one line (None: no guide rule)."""
-        name = self.cfg.agent.guide_rule
+        name = self.guide_rule
         return None if name == "none" else RuleAdvisor.named(name)
+
+    @functools.cached_property
+    def guide_rule(self) -> str:
+        """``agent.guide_rule``, with ``auto`` resolved: the rule of higher mean throughput on
+        the validation episodes (FIFO on a tie), deterministic, so a resume resolves it alike."""
+        name = self.cfg.agent.guide_rule
+        if name != "auto":
+            return name
+        from gantry_sb3.learning.evaluation import better_rule
+
+        t = self.cfg.training
+        return better_rule(
+            self.cfg.line, t.validation_episodes, t.validation_minutes / 60.0, VALIDATION_SEED
+        )
 
     def _shared_line(self) -> SharedLine:
         """A line for views: the built-in one, or one fed by the external simulator."""
