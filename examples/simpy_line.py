@@ -1,11 +1,12 @@
 """A reference client of gantry-sb3's HTTP interface: a small SimPy model of the study's line.
 
-Copy it to connect your own simulator: it uses SimPy and httpx, not gantry-sb3 (PyYAML too for
-``--config``). Conveyor_In, work steps of machines (3 x 2: Station_A/B, C/D, E/F), Conveyor_Out
-on one track; I-loaders drive, load, unload and wait in their work areas and never pass. When a
-loader needs a decision, the model sends the line's STATE to ``POST /v1/query_agent`` and carries
-out the answer; what it cannot carry out runs as a timed no-op, reported as ``invalid`` at the
-next query. An episode is ``/v1/sim_start``, the queries, ``/v1/sim_end`` at the horizon.
+Copy it to connect your own simulator: it uses SimPy and the standard library (PyYAML too for
+``--config``), not gantry-sb3. Conveyor_In, work steps of machines (3 x 2: Station_A/B, C/D,
+E/F), Conveyor_Out on one track; I-loaders drive, load, unload and wait in their work areas and
+never pass. When a loader needs a decision, the model sends the line's STATE to
+``POST /v1/query_agent`` and carries out the answer; what it cannot carry out runs as a timed
+no-op, reported as ``invalid`` at the next query. An episode is ``/v1/sim_start``, the queries,
+``/v1/sim_end`` at the horizon.
 
     gantry-sb3 train -p exp2-restricted --listen 127.0.0.1:8765 --episodes 20    # terminal 1
     python examples/simpy_line.py --episodes 20                                  # terminal 2
@@ -17,11 +18,14 @@ sent to the server as is; missing keys take the study's values (``DEFAULTS``) on
 from __future__ import annotations
 
 import argparse
+import contextlib
+import http.client
+import json
 import random
 import sys
 from dataclasses import dataclass
+from urllib.parse import urlsplit
 
-import httpx
 import simpy
 
 EXP2_LINE = {
@@ -304,24 +308,31 @@ class SimPyLine:
 
 
 class AgentClient:
-    """The contract's three routes over one keep-alive HTTP connection."""
+    """The contract's three routes over one keep-alive connection (or the tests' ``transport``)."""
 
     def __init__(self, url: str, token: str | None = None, transport=None) -> None:
-        headers = {"Authorization": f"Bearer {token}"} if token else {}
-        self.http = httpx.Client(base_url=url, headers=headers, timeout=30.0, transport=transport)
+        auth = {"Authorization": f"Bearer {token}"} if token else {}
+        self.headers = {"Content-Type": "application/json", **auth}
+        # One request at a time: every decision waits for its answer.
+        self.http = http.client.HTTPConnection(urlsplit(url).netloc, timeout=30.0)
+        self.send = transport or self.send_http
         self.n_actions = 0
+
+    def send_http(self, route: str, body: bytes, headers: dict) -> tuple[int, str, str]:
+        self.http.request("POST", route, body, headers)
+        r = self.http.getresponse()
+        return r.status, r.getheader("content-type", ""), r.read().decode()
 
     def post(self, route: str, body: dict) -> dict:
         try:
-            response = self.http.post(route, json=body)
-        except httpx.HTTPError as exc:
+            status, kind, text = self.send(route, json.dumps(body).encode(), self.headers)
+        except (OSError, http.client.HTTPException) as exc:
+            self.http.close()
             raise ProtocolError(f"{route}: {exc}") from exc
-        if response.status_code >= 400:  # the reason: {"error": ...}, else the body's text
-            reason = response.text
-            if response.headers.get("content-type", "").startswith("application/json"):
-                reason = response.json().get("error", reason)
-            raise ProtocolError(f"{route}: {response.status_code} {' '.join(str(reason).split())}")
-        return response.json()
+        if status >= 400:  # the reason: {"error": ...}, else the body's text
+            reason = json.loads(text).get("error", text) if "json" in kind else text
+            raise ProtocolError(f"{route}: {status} {' '.join(str(reason).split())}")
+        return json.loads(text)
 
     def start(self, line: dict, seed: int, layout: Layout) -> dict:
         answer = self.post("/v1/sim_start", {"line": line, "seed": seed})
@@ -358,7 +369,7 @@ def run_episodes(args: argparse.Namespace, transport=None) -> list[float]:
     layout = Layout(line)
     agent = AgentClient(args.url, args.token, transport)
     results = []
-    with agent.http:
+    with contextlib.closing(agent.http):
         for k in range(args.episodes):
             started = agent.start(line, args.seed + k, layout)
             # The episode's length: --hours, else what the server expects, else 20 minutes

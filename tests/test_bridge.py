@@ -190,6 +190,72 @@ def test_bodies_that_do_not_fit_the_line_are_422(
     assert client.post("/v1/query_agent", json=query(ep)).status_code == 200
 
 
+def test_the_lean_query_path_answers_as_fastapi_does() -> None:
+    """POST /v1/query_agent takes a lean path (BridgeApp); whatever it does not take goes on to
+    FastAPI. Both give the same status and body, refusals and answers alike."""
+    import json
+
+    link = ExternalLink(LINE, timeout=5)
+    thread = threading.Thread(target=serve_episodes, args=(link, FifoController()), daemon=True)
+    thread.start()
+    json_type = {"content-type": "application/json"}
+    with (
+        TestClient(create_app(link, token="s3cret")) as lean,
+        TestClient(create_app(link, token="s3cret", lean=False)) as plain,
+    ):
+        assert type(lean.app).lean_query is None and lean.app.lean_query is not None  # type: ignore[attr-defined]
+        assert plain.app.lean_query is None  # type: ignore[attr-defined]
+        auth = {"Authorization": "Bearer s3cret"}
+        r = lean.post("/v1/sim_start", json={"line": SECTION}, headers=auth)
+        ep = r.json()["episode"]
+        good = json.dumps(query(ep)).encode()
+        lean_query = lean.app.lean_query  # type: ignore[attr-defined]
+        taken: list[bool] = []
+
+        async def spied(scope: Any, body: bytes) -> Any:
+            answer = await lean_query(scope, body)
+            taken.append(answer is not None)
+            return answer
+
+        lean.app.lean_query = spied  # type: ignore[attr-defined]
+        ok = {**json_type, **auth}
+        # (body, headers, whether the lean path answers it itself)
+        cases: list[tuple[bytes, dict[str, str], bool]] = [
+            (good, ok, True),  # answered (both paths: FIFO on the same state)
+            (good, {**json_type, "authorization": "bearer s3cret"}, True),  # any case of scheme
+            (good, {"content-type": "application/json; charset=utf-8", **auth}, True),
+            (good, json_type, False),  # no token
+            (good, {**json_type, "Authorization": "Bearer s3cre"}, False),
+            (good, {**json_type, "Authorization": "Basic s3cret"}, False),
+            (good, auth, False),  # no content type
+            (good, {"content-type": "text/plain", **auth}, False),
+            (b'{"episode": "x", ', ok, False),
+            (b"", ok, False),
+            (b"[1, 2]", ok, False),
+            (b'{"episode": 1}', ok, False),
+            (json.dumps(query(ep, time=float("nan"))).encode(), ok, False),
+            (json.dumps(query(ep, colour="red")).encode(), ok, False),
+            (json.dumps(query(ep, loader=5)).encode(), ok, True),  # the line's checks: 422
+            (json.dumps(query("nope")).encode(), ok, True),  # the link's: 404
+            (json.dumps(query(ep, state=state(loaders=_loaders(station="Station_E")))).encode(),
+             ok, True),
+        ]  # fmt: skip
+        for body, headers, lean_answers in cases:
+            taken.clear()
+            a = lean.post("/v1/query_agent", content=body, headers=headers)
+            assert taken == [lean_answers], (body, headers)
+            b = plain.post("/v1/query_agent", content=body, headers=headers)
+            assert (a.status_code, a.content) == (b.status_code, b.content), (body, headers)
+            assert a.headers["content-type"] == b.headers["content-type"] == "application/json"
+            assert a.headers.get("www-authenticate") == b.headers.get("www-authenticate")
+        statuses = {
+            lean.post("/v1/query_agent", content=b, headers=h).status_code for b, h, _ in cases
+        }
+        assert statuses == {200, 400, 401, 404, 422}
+    link.close()
+    thread.join(5)
+
+
 def test_a_line_of_another_layout_or_invalid_is_refused(
     served: tuple[TestClient, ExternalLink, GatedFifo],
 ) -> None:
@@ -503,3 +569,71 @@ def test_what_state_lacks_is_derived_as_the_built_in_line_has_it() -> None:
     reference = Line(LINE, 3).run(FifoController(), 1200.0)
     assert fifo.checked > 500
     assert ended.throughput_per_hour == reference.throughput_per_hour > 0
+
+
+# ---------------------------------------------------------------------------------- the client
+def test_the_clients_connection_reads_any_framing_and_reconnects() -> None:
+    """The built-in client's keep-alive connection (bridge.wire): answers by Content-Length,
+    chunked and closed; a server that closed the kept-alive connection gets the request anew
+    on a new one, once: closed again without an answer, the request fails."""
+    import socket
+
+    from gantry_sb3.bridge.wire import Connection, WireError
+
+    answers = [
+        b"HTTP/1.1 200 OK\r\nContent-Length: 2\r\n\r\nab",
+        b"HTTP/1.1 200 OK\r\nTransfer-Encoding: chunked\r\n\r\n3\r\ncde\r\n1;x=y\r\nf\r\n0\r\n\r\n",
+        b"HTTP/1.1 422 Unprocessable\r\nContent-Length: 3\r\nConnection: close\r\n\r\nbad",
+        b"HTTP/1.1 200 OK\r\nContent-Length: 1\r\n\r\ng",  # on a new connection
+        b"HTTP/1.0 200 OK\r\n\r\nuntil closed",
+        b"HTTP/1.1 200 OK\r\ncontent-length: 1\r\n\r\ni",  # a new connection, kept
+        None,  # it closes the kept one without an answer: the client sends anew, on a new one
+        b"HTTP/1.1 200 OK\r\ncontent-length: 1\r\n\r\nh",
+        None,
+        None,  # that one closed too: the request fails
+    ]
+    requests: list[bytes] = []
+    server = socket.create_server(("127.0.0.1", 0))
+
+    def serve() -> None:
+        pending = list(answers)
+        while pending:
+            conn, _ = server.accept()
+            with conn:
+                while pending:
+                    data = conn.recv(65536)
+                    if not data:
+                        break
+                    requests.append(data)
+                    answer = pending.pop(0)
+                    if answer is None:
+                        break
+                    conn.sendall(answer)
+                    if b"close" in answer or answer.startswith(b"HTTP/1.0"):
+                        break
+
+    thread = threading.Thread(target=serve, daemon=True)
+    thread.start()
+    http = Connection(f"http://127.0.0.1:{server.getsockname()[1]}/base", {"X-Token": "t"})
+    assert http.request("POST", "/a", b"{}")[::2] == (200, b"ab")
+    assert http.request("POST", "/b", b"{}")[::2] == (200, b"cdef")
+    status, headers, body = http.request("POST", "/c", b"{}")
+    assert (status, headers["connection"], body) == (422, "close", b"bad")
+    assert http.request("GET", "/d")[::2] == (200, b"g")
+    assert http.request("GET", "/e")[::2] == (200, b"until closed")
+    assert http.request("POST", "/i", b"{}")[::2] == (200, b"i")
+    assert http.request("POST", "/f", b"{}")[::2] == (200, b"h")  # sent twice
+    with pytest.raises(WireError, match="connection closed"):
+        http.request("POST", "/g", b"{}")  # sent twice, closed twice
+    thread.join(5)
+    port = server.getsockname()[1]
+    server.close()
+    first = requests[0].decode()
+    assert first.startswith("POST /base/a HTTP/1.1\r\n") and "X-Token: t\r\n" in first
+    assert first.endswith("Content-Length: 2\r\n\r\n{}")
+    paths = [r.split(b" ", 2)[1] for r in requests]
+    assert paths == [
+        b"/base/" + p for p in (b"a", b"b", b"c", b"d", b"e", b"i", b"f", b"f", b"g", b"g")
+    ]
+    with pytest.raises(WireError, match="cannot connect"):
+        Connection(f"http://127.0.0.1:{port}").request("GET", "/")

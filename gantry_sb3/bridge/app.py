@@ -13,8 +13,9 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import secrets
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from typing import Any
 
 from fastapi import Depends, FastAPI, Request
@@ -22,6 +23,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import ValidationError
+from starlette.types import Message, Receive, Scope, Send
 
 from gantry_sb3.bridge.schema import (
     AgentAnswer,
@@ -49,6 +51,7 @@ from gantry_sb3.sim.external import (
     Started,
     UnavailableError,
     UnknownEpisodeError,
+    action_names,
     final_outcomes,
 )
 
@@ -72,6 +75,9 @@ _ERRORS: dict[int | str, dict[str, Any]] = {
 }
 
 
+_NO_ANSWER = object()  # what a query's future is settled with when the learner does not answer
+
+
 def _error(status: int, message: str, **headers: str) -> JSONResponse:
     return JSONResponse({"error": " ".join(message.split())}, status_code=status, headers=headers)
 
@@ -87,10 +93,121 @@ def _one_line(exc: RequestValidationError) -> tuple[int, str]:
     return 422, f"{loc}: {first['msg']}{more}"
 
 
-def create_app(link: ExternalLink, token: str | None = None) -> FastAPI:
+Lean = Callable[[Scope, bytes], Awaitable["tuple[int, bytes] | None"]]
+
+
+class BridgeApp(FastAPI):
+    """FastAPI, with ``POST /v1/query_agent`` (every decision of the twin) on a lean path.
+
+    The lean path reads the body, parses it once (``json.loads``) and validates it with the
+    contract's own pydantic model, then answers with bytes made once per action: FastAPI's
+    routing, dependency solving and response model cost several times the rest of a round
+    trip. A body it does not take (not JSON, off the schema, a missing or wrong token) goes on
+    to FastAPI unchanged, so every refusal is FastAPI's, word for word, and ``/docs`` shows the
+    route as declared.
+    """
+
+    lean_query: Lean | None = None
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        lean = self.lean_query
+        if (
+            lean is not None
+            and scope["type"] == "http"
+            and scope["path"] == "/v1/query_agent"
+            and scope["method"] == "POST"
+        ):
+            body = b""
+            while True:
+                message = await receive()
+                if message["type"] != "http.request":
+                    return  # the client went away
+                body += message.get("body", b"")
+                if not message.get("more_body", False):
+                    break
+            answered = await lean(scope, body)
+            if answered is not None:
+                status, payload = answered
+                await send({
+                    "type": "http.response.start",
+                    "status": status,
+                    "headers": [
+                        (b"content-type", b"application/json"),
+                        (b"content-length", str(len(payload)).encode()),
+                    ],
+                })  # fmt: skip
+                await send({"type": "http.response.body", "body": payload})
+                return
+            receive = _replay(body, receive)
+        await super().__call__(scope, receive, send)
+
+
+def _replay(body: bytes, receive: Receive) -> Receive:
+    """``receive`` with the body already read given back first."""
+    given = False
+
+    async def again() -> Message:
+        nonlocal given
+        if given:
+            return await receive()
+        given = True
+        return {"type": "http.request", "body": body, "more_body": False}
+
+    return again
+
+
+def _error_bytes(message: str) -> bytes:
+    """The body of ``_error``'s JSONResponse, byte for byte."""
+    text = " ".join(message.split())
+    return json.dumps({"error": text}, ensure_ascii=False, separators=(",", ":")).encode()
+
+
+def _lean_query(
+    decide: Callable[[QueryAgent], Awaitable[Decision]], token: str | None, names: list[str]
+) -> Lean:
+    """The lean path of ``/v1/query_agent``: (status, body), or None to leave it to FastAPI."""
+    answers = [
+        json.dumps({"action": a, "name": n}, ensure_ascii=False, separators=(",", ":")).encode()
+        for a, n in enumerate(names)
+    ]
+    expected = f"bearer {token}".encode() if token is not None else None
+    validate = QueryAgent.model_validate_json  # JSON parsed and checked in one pass
+
+    async def lean(scope: Scope, body: bytes) -> tuple[int, bytes] | None:
+        content_type = authorization = None  # the first of each, as Starlette reads them
+        for key, value in scope["headers"]:
+            if key == b"content-type" and content_type is None:
+                content_type = value
+            elif key == b"authorization" and authorization is None:
+                authorization = value
+        if content_type is None:
+            return None
+        kind, _, _ = content_type.partition(b";")
+        if kind.strip().lower() != b"application/json":
+            return None
+        if expected is not None and (
+            authorization is None
+            or not secrets.compare_digest(authorization[:7].lower() + authorization[7:], expected)
+        ):
+            return None
+        try:
+            query = validate(body)
+        except ValidationError:  # FastAPI says what is wrong, in its words
+            return None
+        try:
+            decision = await decide(query)
+        except BridgeError as exc:
+            return STATUS.get(type(exc), 409), _error_bytes(str(exc))
+        return 200, answers[decision.action]
+
+    return lean
+
+
+def create_app(link: ExternalLink, token: str | None = None, *, lean: bool = True) -> BridgeApp:
     """The contract's routes over ``link``; with ``token`` every route needs
-    ``Authorization: Bearer <token>``."""
-    app = FastAPI(
+    ``Authorization: Bearer <token>``. ``lean``: well-formed queries take the lean path
+    (:class:`BridgeApp`); without it every request goes through FastAPI (the tests compare)."""
+    app = BridgeApp(
         title="gantry-sb3 bridge",
         version="1",
         description=(
@@ -140,12 +257,14 @@ def create_app(link: ExternalLink, token: str | None = None) -> FastAPI:
                 loop.call_soon_threadsafe(settle, value)
 
         submit(reply)
+        # A timer rather than asyncio.wait_for: no extra task and waiter per request.
+        timer = loop.call_later(link.answer_timeout, settle, _NO_ANSWER)
         try:
-            value = await asyncio.wait_for(future, link.answer_timeout)
-        except TimeoutError:
-            raise UnavailableError(
-                f"no answer from the learner within {link.answer_timeout:g} s"
-            ) from None
+            value = await future
+        finally:
+            timer.cancel()
+        if value is _NO_ANSWER:
+            raise UnavailableError(f"no answer from the learner within {link.answer_timeout:g} s")
         if isinstance(value, BridgeError):
             raise value
         return value
@@ -178,20 +297,26 @@ def create_app(link: ExternalLink, token: str | None = None) -> FastAPI:
             episode_seconds=started.episode_seconds,
         )
 
-    @app.post("/v1/query_agent", response_model=AgentAnswer, responses=_ERRORS, dependencies=deps)
-    async def query_agent(body: QueryAgent) -> AgentAnswer:
-        """A loader asks for its next action; the answer is a global action id."""
+    async def decide(body: QueryAgent) -> Decision:
         loader = reader.loader(body.loader)
         outcome, step = reader.outcome(body.last_outcome, body.last_step, "query")
         state = _state(body.state)
-        decision: Decision = await answer(
+        return await answer(
             lambda reply: link.query(
                 QueryRequest(
                     body.episode, loader, body.time, outcome, step, state, reply, body.was_blocked
                 )
             )
         )
+
+    @app.post("/v1/query_agent", response_model=AgentAnswer, responses=_ERRORS, dependencies=deps)
+    async def query_agent(body: QueryAgent) -> AgentAnswer:
+        """A loader asks for its next action; the answer is a global action id."""
+        decision = await decide(body)
         return AgentAnswer(action=decision.action, name=decision.name)
+
+    if lean:
+        app.lean_query = _lean_query(decide, token, action_names(reader.layout))
 
     @app.post("/v1/sim_end", response_model=SimEnded, responses=_ERRORS, dependencies=deps)
     async def sim_end(body: SimEnd) -> SimEnded:

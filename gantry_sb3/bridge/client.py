@@ -1,5 +1,6 @@
-"""The built-in line as an external simulator: it speaks the contract over HTTP (httpx, one
-keep-alive connection), for the tests, the benchmark, and as a worked example.
+"""The built-in line as an external simulator: it speaks the contract over HTTP (one keep-alive
+connection, :mod:`~gantry_sb3.bridge.wire`), for the tests, the benchmark, and as a worked
+example.
 
 It sends every field it knows, the optional ones too (planned action ends and processing ends,
 blocking during the action, the outcomes of actions that completed exactly at the end, blocked
@@ -21,8 +22,7 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
-import httpx
-
+from gantry_sb3.bridge.wire import Connection, WireError
 from gantry_sb3.config.line import LineConfig
 from gantry_sb3.sim.backend import Kind, MachineState, RewardType
 from gantry_sb3.sim.line import Line
@@ -68,12 +68,11 @@ class BuiltinLineClient:
         self.section = (
             line_section if line_section is not None else self.config.model_dump(mode="json")
         )
-        headers = {"Content-Type": "application/json"}
-        if token:
-            headers["Authorization"] = f"Bearer {token}"
-        self.http = httpx.Client(headers=headers, timeout=timeout)
-        self._base = url.rstrip("/")
-        self._urls: dict[str, httpx.URL] = {}  # parsed once: httpx parses a str on every call
+        headers = {"Authorization": f"Bearer {token}"} if token else {}
+        try:
+            self.http = Connection(url, headers, timeout)
+        except WireError as exc:
+            raise ClientError(str(exc)) from None
         self.line = Line(self.config, 0)
         names = self.line.station_names
         self._names = names
@@ -89,20 +88,21 @@ class BuiltinLineClient:
         self.close()
 
     def post(self, route: str, body: dict[str, Any]) -> dict[str, Any]:
-        url = self._urls.get(route)
-        if url is None:
-            url = self._urls[route] = httpx.URL(self._base + route)
         try:
-            r = self.http.post(url, content=json.dumps(body).encode())
-        except httpx.HTTPError as exc:
+            status, _, answer = self.http.request("POST", route, json.dumps(body).encode())
+        except WireError as exc:
             raise ClientError(f"{route}: {exc}") from None
-        if r.status_code != 200:
-            try:
-                reason = r.json().get("error", r.text)
-            except ValueError:
-                reason = r.text
-            raise ClientError(f"{route}: {r.status_code} {reason}")
-        return r.json()
+        try:
+            data = json.loads(answer)
+        except ValueError:
+            data = None
+        if status != 200:
+            text = answer.decode("utf-8", "replace")
+            reason = data.get("error", text) if isinstance(data, dict) else text
+            raise ClientError(f"{route}: {status} {' '.join(str(reason).split())}")
+        if not isinstance(data, dict):
+            raise ClientError(f"{route}: the answer is not a JSON object: {answer[:80]!r}")
+        return data
 
     def state(self) -> dict[str, Any]:
         """The line's STATE in the contract's names, with the optional planned times."""
@@ -217,11 +217,14 @@ def wait_until_up(url: str, timeout: float = 60.0) -> None:
     """Wait for a server to accept connections (its OpenAPI document answers)."""
     deadline = time.monotonic() + timeout
     while True:
+        http = Connection(url, timeout=2.0)
         try:
-            if httpx.get(url.rstrip("/") + "/openapi.json", timeout=2.0).status_code == 200:
+            if http.request("GET", "/openapi.json")[0] == 200:
                 return
-        except httpx.HTTPError:
+        except WireError:
             pass
+        finally:
+            http.close()
         if time.monotonic() > deadline:
             raise ClientError(f"no server at {url} within {timeout:g} s")
         time.sleep(0.2)

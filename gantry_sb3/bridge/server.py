@@ -6,10 +6,12 @@ a bearer token (``--token``), since the routes steer a production line's twin.
 
 from __future__ import annotations
 
+import asyncio
 import ipaddress
 import socket
 import threading
 import time
+from typing import Any
 
 DEFAULT_HOST = "127.0.0.1"
 
@@ -73,6 +75,65 @@ def bind(host: str, port: int) -> socket.socket:
     return sock
 
 
+class _OneWrite:
+    """A transport whose writes within one callback of the event loop leave in one ``send``.
+
+    uvicorn writes an answer's status line and headers, then its body: two writes, two TCP
+    segments, and so two wake-ups of a client that waits for the whole answer (its first read
+    ends with the headers). Held until the current callback ends, they leave as one segment.
+    """
+
+    def __init__(self, transport: asyncio.Transport) -> None:
+        self._transport = transport
+        self._held: list[bytes] = []
+        self._loop = asyncio.get_running_loop()
+
+    def write(self, data: bytes | bytearray | memoryview) -> None:
+        if not self._held:
+            self._loop.call_soon(self._flush)
+        self._held.append(bytes(data))
+
+    def writelines(self, lines: Any) -> None:
+        for data in lines:
+            self.write(data)
+
+    def _flush(self) -> None:
+        if self._held:
+            data = b"".join(self._held)
+            self._held.clear()
+            if not self._transport.is_closing():
+                self._transport.write(data)
+
+    def write_eof(self) -> None:
+        self._flush()
+        self._transport.write_eof()
+
+    def close(self) -> None:
+        self._flush()
+        self._transport.close()
+
+    def abort(self) -> None:
+        self._held.clear()
+        self._transport.abort()
+
+    def get_write_buffer_size(self) -> int:
+        return self._transport.get_write_buffer_size() + sum(map(len, self._held))
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._transport, name)
+
+
+def _one_write_protocol() -> type[asyncio.Protocol]:
+    """uvicorn's HTTP/1.1 protocol (httptools if installed, else h11) over :class:`_OneWrite`."""
+    from uvicorn.protocols.http.auto import AutoHTTPProtocol
+
+    class OneWriteProtocol(AutoHTTPProtocol):  # type: ignore[misc, valid-type]
+        def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
+            super().connection_made(_OneWrite(transport))  # type: ignore[arg-type]
+
+    return OneWriteProtocol
+
+
 class HttpServer:
     """uvicorn serving ``app`` on an already bound socket, in a daemon thread."""
 
@@ -87,6 +148,8 @@ class HttpServer:
             log_level="warning",
             access_log=False,
             lifespan="off",
+            http=_one_write_protocol(),
+            proxy_headers=False,  # no proxy in front: the client's own address is the peer's
             timeout_keep_alive=300,  # a twin may think long between two queries
         )
         self._server = uvicorn.Server(config)

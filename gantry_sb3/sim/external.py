@@ -200,6 +200,66 @@ class StateReader:
         queue: int,
         expected_finish: Mapping[str, float] | None = None,
     ) -> LineState:
+        """STATE in station indices. Every query's STATE passes here, so a STATE that fits the
+        line takes a path without the names of the fields; anything else goes to
+        :meth:`_checked_state`, which says what is wrong."""
+        lay = self.layout
+        index = self._index
+        kinds = _KINDS_BY_NAME
+        n_steps = lay.n_steps
+        if len(loaders) != lay.n_loaders or len(machines) != len(self._machines) or queue < 0:
+            return self._checked_state(loaders, machines, queue, expected_finish)
+        statuses = []
+        for (lo, hi), raw in zip(lay.areas, loaders):  # noqa: B905 (lengths checked)
+            s = index.get(raw["station"], -1)
+            kind = kinds.get(raw["action"])
+            target_name = raw.get("target")
+            target = -1 if target_name is None else index.get(target_name, -1)
+            grip = raw.get("gripper")
+            if grip is None:
+                gripper = -1
+            elif grip == "finished":
+                gripper = n_steps
+            elif type(grip) is int and 1 <= grip <= n_steps:
+                gripper = grip - 1
+            else:
+                gripper = -2
+            end = raw.get("action_end")
+            if (
+                not lo <= s <= hi
+                or kind is None
+                or (target_name is not None and not lo <= target <= hi)
+                or (kind == DRIVE and target < 0)
+                or gripper == -2
+                or (end is not None and not math.isfinite(end))
+            ):
+                return self._checked_state(loaders, machines, queue, expected_finish)
+            statuses.append(LoaderStatus(s, kind, target, bool(raw["blocked"]), gripper, end))
+        states = [EMPTY] * lay.n_stations
+        machine_names = self._machines
+        failures = lay.failures
+        for name, value in machines.items():
+            st = _MACHINES_BY_NAME.get(value)
+            if name not in machine_names or st is None or (st == FAILED and not failures):
+                return self._checked_state(loaders, machines, queue, expected_finish)
+            states[index[name]] = st
+        finish: tuple[float | None, ...] | None = None
+        if expected_finish:
+            ends: list[float | None] = [None] * lay.n_stations
+            for name, value in expected_finish.items():
+                if name not in machine_names or (value is not None and not math.isfinite(value)):
+                    return self._checked_state(loaders, machines, queue, expected_finish)
+                ends[index[name]] = value
+            finish = tuple(ends)
+        return LineState(tuple(statuses), tuple(states), queue, finish)
+
+    def _checked_state(
+        self,
+        loaders: Sequence[Mapping[str, Any]],
+        machines: Mapping[str, str],
+        queue: int,
+        expected_finish: Mapping[str, float] | None = None,
+    ) -> LineState:
         lay = self.layout
         if len(loaders) != lay.n_loaders:
             raise InvalidRequestError(
