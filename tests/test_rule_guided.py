@@ -512,6 +512,39 @@ def test_pretraining_steps_come_once_when_training_begins(steps: int) -> None:
     assert model._n_updates == steps  # once only
 
 
+def test_kept_demonstrations_survive_the_buffer_wrapping_around() -> None:
+    model = guided(
+        RuleEnv(length=100),
+        RuleGuidance(warmup=True, margin_loss_weight=1.0, keep_demonstrations=True),
+        learning_starts=300,
+        buffer_size=1000,
+        **NO_TRAINING,
+    )
+    model.learn(300)
+    buf = model.replay_buffer
+    warmup = buf.observations[:300].copy(), buf.demo_actions[:300].copy()
+    assert (warmup[1] >= 0).all()  # the warm-up is all demonstrations
+    model.learn(2500, reset_num_timesteps=False)  # the buffer wraps around twice
+    # kept: what was stored when training began, the warm-up and the step that began it
+    assert buf.kept == 301 and buf.full
+    assert (buf.observations[:300] == warmup[0]).all()
+    assert (buf.demo_actions[:300] == warmup[1]).all()
+    # everything after the kept part was overwritten by later, non-demonstration transitions
+    assert (buf.demo_actions[300:] == -1).all()
+
+
+def test_without_keeping_the_warmup_is_overwritten() -> None:
+    model = guided(
+        RuleEnv(length=100),
+        RuleGuidance(warmup=True, margin_loss_weight=1.0),
+        learning_starts=300,
+        buffer_size=1000,
+        **NO_TRAINING,
+    )
+    model.learn(1300)
+    assert model.replay_buffer.kept == 0 and (model.replay_buffer.demo_actions == -1).all()
+
+
 def test_margin_loss_teaches_the_rules_action_and_stops_when_annealed() -> None:
     """Trained on demonstrations with a zero reward, the margin loss alone makes the greedy
     choice the rule's; once annealed, training logs no margin loss."""
@@ -595,11 +628,11 @@ def test_unguided_model_is_the_studys() -> None:
     [
         (
             {"rule_share": 0.2},
-            "rule_share, margin_loss_weight and pretrain_steps need a guide_rule",
+            "rule_share, margin_loss_weight, pretrain_steps and keep_demonstrations need a guide_rule",
         ),
         (
             {"margin_loss_weight": 1.0},
-            "rule_share, margin_loss_weight and pretrain_steps need a guide_rule",
+            "rule_share, margin_loss_weight, pretrain_steps and keep_demonstrations need a guide_rule",
         ),
         ({"guide_rule": "fifo", "algo": "maskable-ppo"}, "guide_rule needs algo dqn"),
         (
@@ -608,7 +641,8 @@ def test_unguided_model_is_the_studys() -> None:
         ),
         ({"guide_rule": "fifo", "rule_share": 1.5}, "rule_share"),
         ({"guide_rule": "planner"}, "guide_rule"),
-        ({"pretrain_steps": 100}, "pretrain_steps need a guide_rule"),
+        ({"pretrain_steps": 100}, "pretrain_steps and keep_demonstrations need a guide_rule"),
+        ({"keep_demonstrations": True}, "keep_demonstrations need a guide_rule"),
         (
             {"guide_rule": "fifo", "margin_loss_weight": 0.5, "margin_loss_final": 1.0},
             "margin_loss_final must be at most margin_loss_weight",
@@ -633,6 +667,7 @@ def test_config_options_are_documented() -> None:
         "margin_anneal_episodes",
         "margin_loss_final",
         "pretrain_steps",
+        "keep_demonstrations",
     ):
         assert fields[name].description, name
 

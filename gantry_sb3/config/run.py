@@ -107,6 +107,11 @@ class AgentConfig(_Strict):
         description="the margin loss's weight after the annealing (DQfD keeps it: the rule's "
         "transitions go on anchoring Q while they are in the buffer); at most margin_loss_weight",
     )
+    keep_demonstrations: bool = Field(
+        default=False,
+        description="with a guide_rule: the warm-up's transitions are never overwritten in the "
+        "replay buffer (DQfD keeps its demonstrations), so the margin loss acts on them all run",
+    )
     pretrain_steps: NonNegativeInt = Field(
         default=0,
         description="with a guide_rule: gradient steps on the warm-up's transitions alone when "
@@ -121,9 +126,15 @@ class AgentConfig(_Strict):
         if self.margin_loss_final > self.margin_loss_weight:
             raise ValueError("margin_loss_final must be at most margin_loss_weight")
         if self.guide_rule == "none":
-            if self.rule_share > 0 or self.margin_loss_weight > 0 or self.pretrain_steps > 0:
+            if (
+                self.rule_share > 0
+                or self.margin_loss_weight > 0
+                or self.pretrain_steps > 0
+                or self.keep_demonstrations
+            ):
                 raise ValueError(
-                    "rule_share, margin_loss_weight and pretrain_steps need a guide_rule"
+                    "rule_share, margin_loss_weight, pretrain_steps and keep_demonstrations "
+                    "need a guide_rule"
                 )
             return self
         if self.algo != "dqn":

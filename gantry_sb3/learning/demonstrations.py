@@ -17,7 +17,9 @@ The env sends the rule's action for each decision state (info key ``RULE_ACTION`
    ``margin_loss_weight`` to ``margin_loss_final`` over ``margin_anneal_episodes`` episodes
    once training has begun.
 4. Pre-training (DQfD's): ``pretrain_steps`` gradient steps on the warm-up's transitions
-   alone, when training begins, before the first learned action.
+   alone, when training begins, before the first learned action; with
+   ``keep_demonstrations`` the warm-up's transitions stay in the replay buffer for the whole
+   run (DQfD keeps its demonstration data), so the margin loss keeps anchoring Q on them.
 
 A transition is a *demonstration* when the rule chose its action (1. or 2.), not when a greedy
 or random action merely coincides with the rule's; the replay buffer keeps the demonstrated
@@ -59,6 +61,7 @@ class RuleGuidance:
     margin_anneal_episodes: int = 200
     margin_loss_final: float = 0.0
     pretrain_steps: int = 0
+    keep_demonstrations: bool = False
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.share <= 1.0:

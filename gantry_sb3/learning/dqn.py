@@ -111,6 +111,9 @@ class MaskedReplayBuffer(ReplayBuffer):
     plus:
 
     :param gamma: discount per unit of duration; None: samples carry no discounts (γ per step)
+
+    ``kept`` (0 unless set): the first ``kept`` entries are never overwritten; once full, the
+    buffer wraps around to ``kept`` instead of 0 (DQfD keeps its demonstrations for the run).
     """
 
     penalties: np.ndarray
@@ -149,6 +152,7 @@ class MaskedReplayBuffer(ReplayBuffer):
         self.durations = np.ones((self.buffer_size, self.n_envs), dtype=np.float32)
         self.demo_actions = np.full((self.buffer_size, self.n_envs), NO_RULE_ACTION, np.int64)
         self.rng = np.random.default_rng()
+        self.kept = 0
 
     def add(
         self,
@@ -174,6 +178,8 @@ class MaskedReplayBuffer(ReplayBuffer):
         self.durations[self.pos] = 1.0 if durations is None else durations
         self.demo_actions[self.pos] = NO_RULE_ACTION if demo_actions is None else demo_actions
         super().add(obs, next_obs, action, reward, done, infos)
+        if self.pos == 0 and getattr(self, "kept", 0):  # wrapped: keep the first entries
+            self.pos = self.kept
 
     def sample(self, batch_size: int, env: VecNormalize | None = None) -> MaskedReplayBufferSamples:  # type: ignore[override]
         if not self.optimize_memory_usage:
@@ -473,6 +479,10 @@ class MaskedDQN(DQN):
             and episode_end_gradient_steps > 0
         ):
             raise ValueError("episode_end_gradient_steps needs gradient_steps >= 0")
+        keeps = rule_guidance is not None and rule_guidance.keep_demonstrations
+        if keeps and kwargs.get("optimize_memory_usage"):
+            # There the last entry's next observation is written over the first entry
+            raise ValueError("keep_demonstrations does not support optimize_memory_usage")
         kwargs = {**STUDY_DEFAULTS, **kwargs}
         kwargs["replay_buffer_class"] = kwargs.get("replay_buffer_class") or MaskedReplayBuffer
         kwargs["policy_kwargs"] = _default_policy_kwargs(kwargs.get("policy_kwargs"))
@@ -855,6 +865,8 @@ class MaskedDQN(DQN):
                 # from it before the first learned action
                 self._pretrained = True
                 self._due_gradient_steps += self.rule_guidance.pretrain_steps
+                if self.rule_guidance.keep_demonstrations and not self.replay_buffer.full:
+                    self.replay_buffer.kept = self.replay_buffer.pos  # the warm-up stays
             self._training_episodes += n_done
             if self.gradient_step_prob is not None:
                 p = self.gradient_step_prob

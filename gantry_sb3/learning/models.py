@@ -109,6 +109,7 @@ def rule_guidance(agent: AgentConfig) -> RuleGuidance | None:
         margin_anneal_episodes=agent.margin_anneal_episodes,
         margin_loss_final=agent.margin_loss_final,
         pretrain_steps=agent.pretrain_steps,
+        keep_demonstrations=agent.keep_demonstrations,
     )
 
 
