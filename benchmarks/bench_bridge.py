@@ -1,11 +1,11 @@
 """Benchmark of the HTTP bridge (issue 15): query round trips per second, and training through
 HTTP against in-process training of the same episodes.
 
-1. Round trips: the built-in line as the client (one httpx keep-alive connection) against a
-   server in another process whose line thread answers every query with FIFO, so the figure is
-   the transport's (STATE in, decision out). Also each side's CPU time per round trip and, as
-   floors on this machine, the same client posting to a trivial FastAPI route and a raw TCP
-   ping-pong of a STATE-sized message.
+1. Round trips: the built-in line as the client (one keep-alive connection,
+   ``gantry_sb3.bridge.wire``) against a server in another process whose line thread answers
+   every query with FIFO, so the figure is the transport's (STATE in, decision out). Also each
+   side's CPU time per round trip and, as floors on this machine, the same client posting to a
+   trivial FastAPI route and a raw TCP ping-pong of a STATE-sized message.
 2. Training: ``Trainer`` in-process, then the same config with the built-in client in another
    process driving it over HTTP; wall times, the slowdown, and whether metrics.csv is the same.
 
@@ -111,9 +111,10 @@ def free_port() -> int:
 
 # ---------------------------------------------------------------------------------- 1. queries
 def round_trips(queries: int) -> None:
-    import httpx
+    import json
 
     from gantry_sb3.bridge.client import BuiltinLineClient
+    from gantry_sb3.bridge.wire import Connection
     from gantry_sb3.config.files import load_line_config
 
     line = load_line_config(PRESET)
@@ -134,22 +135,23 @@ def round_trips(queries: int) -> None:
         server.wait()
     print(
         f"bridge round trips: {done} queries in {wall:.2f} s = {done / wall:.0f}/s; CPU per round "
-        f"trip: client {1e6 * client_cpu / done:.0f} us (built-in line, STATE, httpx), server "
+        f"trip: client {1e6 * client_cpu / done:.0f} us (built-in line, STATE, HTTP), server "
         f"{1e6 * server_cpu / done:.0f} us (HTTP, checks, line thread, FIFO)"
     )
     port = free_port()
     server = child("trivial", port)
     try:
         body = {"episode": "x", "loader": 0, "time": 0.0, "last_outcome": "none"}
-        with httpx.Client(base_url=f"http://127.0.0.1:{port}") as http:
-            for _ in range(50):
-                http.post("/echo", json=body)
-            n = min(queries, 2000)
-            t0, c0, s0 = time.perf_counter(), time.process_time(), cpu_seconds(server.pid)
-            for _ in range(n):
-                http.post("/echo", json=body)
-            wall = time.perf_counter() - t0
-            client_cpu, server_cpu = time.process_time() - c0, cpu_seconds(server.pid) - s0
+        http = Connection(f"http://127.0.0.1:{port}")
+        for _ in range(50):
+            http.request("POST", "/echo", json.dumps(body).encode())
+        n = min(queries, 2000)
+        t0, c0, s0 = time.perf_counter(), time.process_time(), cpu_seconds(server.pid)
+        for _ in range(n):
+            json.loads(http.request("POST", "/echo", json.dumps(body).encode())[2])
+        wall = time.perf_counter() - t0
+        client_cpu, server_cpu = time.process_time() - c0, cpu_seconds(server.pid) - s0
+        http.close()
     finally:
         server.kill()
         server.wait()

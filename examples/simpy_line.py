@@ -162,7 +162,6 @@ class SimPyLine:
         m, f = self.machines[s], self.cfg["failures"]
         p, spread = self.lay.processing[self.lay.step[s] - 1], self.cfg["processing_spread"]
         p = self.rng_proc.uniform(p - spread, p + spread) if spread else p
-        m.state = "processing"
         if m.ttf < p:  # it fails after ttf seconds of processing; the repair scraps the part
             yield self.env.timeout(m.ttf)
             m.state = "failed"
@@ -264,6 +263,7 @@ class SimPyLine:
         if deliver:
             self.finished += 1
             return "deliver", None
+        machine.state = "processing"  # now, not when the process starts: the next query shows it
         self.env.process(self.processing(s))
         return "unload", lay.step[s]
 

@@ -161,7 +161,7 @@ class FakeServer:
         if previous is None:
             expect(outcome == "none" and t == 0.0, "every loader's first query is at 0, 'none'")
         else:
-            self.check_outcome(line, i, previous, t, outcome, step, me)
+            self.check_outcome(line, i, previous, t, outcome, step, me, state["machines"])
         if outcome == "deliver":
             ep["delivered"] += 1
         self.outcomes[outcome] += 1
@@ -172,7 +172,14 @@ class FakeServer:
 
     @staticmethod
     def check_outcome(
-        line: Line, i: int, previous: Any, t: float, outcome: str, step: Any, me: Any
+        line: Line,
+        i: int,
+        previous: Any,
+        t: float,
+        outcome: str,
+        step: Any,
+        me: Any,
+        machines: dict[str, str],
     ) -> None:
         t0, action, before = previous
         was = before["loaders"][i]
@@ -202,6 +209,9 @@ class FakeServer:
                 expect(t - t0 >= line.unload_time - 1e-9, "an unload takes unload_time")
             if outcome == "unload":
                 expect(step == line.step[pos] == was["gripper"], f"last_step {step} at {pos}")
+                # At the unload's own query, as on the built-in line (the server's mirror takes
+                # this query as the start of processing).
+                expect(machines[was["station"]] == "processing", "processing from the unload on")
             if outcome == "deliver":
                 expect(pos == n - 1 and was["gripper"] == "finished", "deliver at Conveyor_Out")
         else:  # wait

@@ -11,6 +11,7 @@ no answer within the timeout.
 
 from __future__ import annotations
 
+import _thread
 import asyncio
 import contextlib
 import json
@@ -76,6 +77,12 @@ _ERRORS: dict[int | str, dict[str, Any]] = {
 
 
 _NO_ANSWER = object()  # what a query's future is settled with when the learner does not answer
+SYNC_WAIT = 0.01  # seconds the loop's thread waits for an answer itself (see answer())
+
+
+def _settle(future: asyncio.Future[Any], value: Any) -> None:
+    if not future.done():
+        future.set_result(value)
 
 
 def _error(status: int, message: str, **headers: str) -> JSONResponse:
@@ -243,26 +250,49 @@ def create_app(link: ExternalLink, token: str | None = None, *, lean: bool = Tru
         return _error(STATUS.get(type(exc), 409), str(exc))
 
     async def answer(submit: Callable[[Callable[[Any], None]], Any]) -> Any:
-        """Submit through the link and await what the line's thread replies."""
-        loop = asyncio.get_running_loop()
-        future: asyncio.Future[Any] = loop.create_future()
+        """Submit through the link and await what the line's thread replies.
 
-        def settle(value: Any) -> None:
-            if not future.done():
-                future.set_result(value)
+        The event loop's thread first waits for the answer itself, up to ``SYNC_WAIT`` seconds
+        (FIFO answers in some 50 us, a model in a few hundred): an answer within that leaves
+        no future, timer and cross-thread wake-up of the loop to pay. Only then does it await
+        the answer (another connection waits at most that long for the loop).
+        """
+        ready = _thread.allocate_lock()
+        ready.acquire()
+        guard = _thread.allocate_lock()
+        box: list[Any] = []  # the answer, once given
+        waiting: list[asyncio.Future[Any]] = []  # the future, once the loop awaits it
+        loop = asyncio.get_running_loop()
 
         def reply(value: Any) -> None:  # called in the line's thread
-            # RuntimeError: the server's loop has stopped, nobody waits for this answer.
-            with contextlib.suppress(RuntimeError):
-                loop.call_soon_threadsafe(settle, value)
+            with guard:
+                if box:
+                    return  # answered already
+                box.append(value)
+                ready.release()
+                future = waiting[0] if waiting else None
+            if future is not None:
+                # RuntimeError: the server's loop has stopped, nobody waits for this answer.
+                with contextlib.suppress(RuntimeError):
+                    loop.call_soon_threadsafe(_settle, future, value)
 
         submit(reply)
-        # A timer rather than asyncio.wait_for: no extra task and waiter per request.
-        timer = loop.call_later(link.answer_timeout, settle, _NO_ANSWER)
-        try:
-            value = await future
-        finally:
-            timer.cancel()
+        if ready.acquire(timeout=SYNC_WAIT):
+            value = box[0]
+        else:
+            with guard:
+                if not box:
+                    waiting.append(loop.create_future())
+            if waiting:
+                future = waiting[0]
+                # A timer rather than asyncio.wait_for: no extra task and waiter per request.
+                timer = loop.call_later(link.answer_timeout, _settle, future, _NO_ANSWER)
+                try:
+                    value = await future
+                finally:
+                    timer.cancel()
+            else:
+                value = box[0]
         if value is _NO_ANSWER:
             raise UnavailableError(f"no answer from the learner within {link.answer_timeout:g} s")
         if isinstance(value, BridgeError):
