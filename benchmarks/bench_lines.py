@@ -191,6 +191,9 @@ def main() -> None:
     p.add_argument("--budget", type=float, default=1.0, help="fraction of the default episodes")
     p.add_argument("--jobs", type=int, default=2)
     p.add_argument("--only", nargs="*", help="entry names, or 'generated' / 'presets'")
+    p.add_argument(
+        "--extra", nargs="*", default=[], help="more presets to run (e.g. sarl-1-loader)"
+    )
     p.add_argument("--agent", nargs="*", default=[], help="agent overrides key=value (ablations)")
     p.add_argument("--env", nargs="*", default=[], help="env overrides key=value (ablations)")
     p.add_argument("--fresh", action="store_true")
@@ -200,6 +203,9 @@ def main() -> None:
     if args.seeds < 1 or args.jobs < 1 or args.val_episodes < 1 or args.budget <= 0:
         p.error("--seeds, --jobs and --val-episodes at least 1, --budget > 0")
     args.max_episodes = 0  # suite.entry_config: no cap
+    unknown = sorted(set(args.extra) - set(preset_names()))
+    if unknown:
+        p.error(f"--extra: no preset named {', '.join(unknown)}")
     out = Path(args.out)
     overrides = {**parse_overrides(args.agent, "agent"), **parse_overrides(args.env, "env")}
     lines = write_generated(out)
@@ -208,7 +214,7 @@ def main() -> None:
         for name, path in lines.items()
     ] + [
         suite.Entry(name, name, "preset", overrides, study="preset")
-        for name in multi_agent_presets()
+        for name in [*multi_agent_presets(), *args.extra]
     ]
     if args.only:
         keep = set(args.only)
