@@ -5,11 +5,13 @@ HTTP against in-process training of the same episodes.
    ``gantry_sb3.bridge.wire``) against a server in another process whose line thread answers
    every query with FIFO, so the figure is the transport's (STATE in, decision out). Also each
    side's CPU time per round trip and, as floors on this machine, the same client posting to a
-   trivial FastAPI route and a raw TCP ping-pong of a STATE-sized message.
+   trivial FastAPI route and to a bare ASGI app on the same uvicorn, and a raw TCP ping-pong of
+   a STATE-sized message.
 2. Training: ``Trainer`` in-process, then the same config with the built-in client in another
    process driving it over HTTP; wall times, the slowdown, and whether metrics.csv is the same.
 
-    python benchmarks/bench_bridge.py [--queries 3000] [--episodes 30] [--minutes 5]
+    python benchmarks/bench_bridge.py [--queries 3000] [--repeat 3] [--episodes 30] [--minutes 5]
+        [--no-training]
 
 Prints the machine's load average before and after: on a shared machine the figures move with it.
 """
@@ -73,6 +75,33 @@ def serve_trivial(port: int) -> None:
     threading.Event().wait()
 
 
+def serve_asgi(port: int) -> None:
+    """A bare ASGI app that answers a constant, on the bridge's uvicorn: the floor of the server."""
+    from gantry_sb3.bridge.server import HttpServer, bind
+
+    answer = b'{"action":0,"name":"drive Conveyor_In"}'
+    start = {
+        "type": "http.response.start",
+        "status": 200,
+        "headers": [
+            (b"content-type", b"application/json"),
+            (b"content-length", b"%d" % len(answer)),
+        ],
+    }
+
+    async def app(scope: dict, receive: object, send: object) -> None:
+        more = True
+        while more:
+            message = await receive()  # type: ignore[operator]
+            more = message.get("more_body", False)
+        await send(start)  # type: ignore[operator]
+        await send({"type": "http.response.body", "body": answer})  # type: ignore[operator]
+
+    HttpServer(app, bind("127.0.0.1", port)).start()
+    print("ready", flush=True)
+    threading.Event().wait()
+
+
 def serve_echo(port: int) -> None:
     """Raw TCP: send back whatever arrives (one connection)."""
     import socket
@@ -110,7 +139,7 @@ def free_port() -> int:
 
 
 # ---------------------------------------------------------------------------------- 1. queries
-def round_trips(queries: int) -> None:
+def round_trips(queries: int, repeat: int = 3) -> None:
     import json
 
     from gantry_sb3.bridge.client import BuiltinLineClient
@@ -123,42 +152,49 @@ def round_trips(queries: int) -> None:
     try:
         with BuiltinLineClient(f"http://127.0.0.1:{port}", line) as client:
             client.run(episodes=1, minutes=5, seed=0)  # warm-up: imports, connection
-            done, seed = 0, 1
+            rates, seed = [], 1
+            for _ in range(repeat):
+                done = 0
+                t0, c0, s0 = time.perf_counter(), time.process_time(), cpu_seconds(server.pid)
+                while done < queries:
+                    done += client.run_episode(minutes=20, seed=seed).queries
+                    seed += 1
+                wall = time.perf_counter() - t0
+                client_cpu, server_cpu = time.process_time() - c0, cpu_seconds(server.pid) - s0
+                rates.append(done / wall)
+                print(
+                    f"bridge round trips: {done} queries in {wall:.2f} s = {done / wall:.0f}/s; "
+                    f"CPU per round trip: client {1e6 * client_cpu / done:.0f} us (built-in line, "
+                    f"STATE, HTTP), server {1e6 * server_cpu / done:.0f} us (HTTP, checks, line "
+                    f"thread, FIFO); load {load()}"
+                )
+    finally:
+        server.kill()
+        server.wait()
+    if repeat > 1:
+        print(f"bridge round trips, median of {repeat}: {sorted(rates)[repeat // 2]:.0f}/s")
+    body = json.dumps({"episode": "x", "loader": 0, "time": 0.0, "last_outcome": "none"})
+    for kind, what in (("trivial", "trivial FastAPI route"), ("asgi", "bare ASGI app, uvicorn")):
+        port = free_port()
+        server = child(kind, port)
+        try:
+            http = Connection(f"http://127.0.0.1:{port}")
+            for _ in range(50):
+                http.request("POST", "/echo", body.encode())
+            n = min(queries, 2000)
             t0, c0, s0 = time.perf_counter(), time.process_time(), cpu_seconds(server.pid)
-            while done < queries:
-                done += client.run_episode(minutes=20, seed=seed).queries
-                seed += 1
+            for _ in range(n):
+                json.loads(http.request("POST", "/echo", body.encode())[2])
             wall = time.perf_counter() - t0
             client_cpu, server_cpu = time.process_time() - c0, cpu_seconds(server.pid) - s0
-    finally:
-        server.kill()
-        server.wait()
-    print(
-        f"bridge round trips: {done} queries in {wall:.2f} s = {done / wall:.0f}/s; CPU per round "
-        f"trip: client {1e6 * client_cpu / done:.0f} us (built-in line, STATE, HTTP), server "
-        f"{1e6 * server_cpu / done:.0f} us (HTTP, checks, line thread, FIFO)"
-    )
-    port = free_port()
-    server = child("trivial", port)
-    try:
-        body = {"episode": "x", "loader": 0, "time": 0.0, "last_outcome": "none"}
-        http = Connection(f"http://127.0.0.1:{port}")
-        for _ in range(50):
-            http.request("POST", "/echo", json.dumps(body).encode())
-        n = min(queries, 2000)
-        t0, c0, s0 = time.perf_counter(), time.process_time(), cpu_seconds(server.pid)
-        for _ in range(n):
-            json.loads(http.request("POST", "/echo", json.dumps(body).encode())[2])
-        wall = time.perf_counter() - t0
-        client_cpu, server_cpu = time.process_time() - c0, cpu_seconds(server.pid) - s0
-        http.close()
-    finally:
-        server.kill()
-        server.wait()
-    print(
-        f"stack floor (trivial FastAPI route, same client library): {n / wall:.0f}/s; CPU per "
-        f"round trip: client {1e6 * client_cpu / n:.0f} us, server {1e6 * server_cpu / n:.0f} us"
-    )
+            http.close()
+        finally:
+            server.kill()
+            server.wait()
+        print(
+            f"stack floor ({what}, same client): {n / wall:.0f}/s; CPU per round trip: client "
+            f"{1e6 * client_cpu / n:.0f} us, server {1e6 * server_cpu / n:.0f} us"
+        )
     import socket
 
     port = free_port()
@@ -239,10 +275,13 @@ def training(episodes: int, minutes: float) -> None:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--queries", type=int, default=3000)
+    p.add_argument("--repeat", type=int, default=3, help="round-trip measurements (median)")
+    p.add_argument("--no-training", action="store_true", help="round trips only")
     p.add_argument("--episodes", type=int, default=30)
     p.add_argument("--minutes", type=float, default=5.0)
     p.add_argument("--serve-fifo", type=int, help=argparse.SUPPRESS)
     p.add_argument("--serve-trivial", type=int, help=argparse.SUPPRESS)
+    p.add_argument("--serve-asgi", type=int, help=argparse.SUPPRESS)
     p.add_argument("--serve-echo", type=int, help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.serve_fifo:
@@ -251,12 +290,16 @@ def main() -> None:
     if args.serve_trivial:
         serve_trivial(args.serve_trivial)
         return
+    if args.serve_asgi:
+        serve_asgi(args.serve_asgi)
+        return
     if args.serve_echo:
         serve_echo(args.serve_echo)
         return
     print(f"load average before: {load()} ({os.cpu_count()} CPUs)")
-    round_trips(args.queries)
-    training(args.episodes, args.minutes)
+    round_trips(args.queries, args.repeat)
+    if not args.no_training:
+        training(args.episodes, args.minutes)
     print(f"load average after: {load()}")
 
 
