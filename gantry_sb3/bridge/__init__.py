@@ -7,7 +7,9 @@ by, the agents over JSON (``docs/bridge.md``).
   :class:`~gantry_sb3.sim.external.ExternalLink`;
 * :mod:`~gantry_sb3.bridge.server`: ``--listen`` parsing, the bind policy, uvicorn in a thread;
 * :mod:`~gantry_sb3.bridge.serve`: trained models answering the twin's queries;
-* :mod:`~gantry_sb3.bridge.client`: the built-in line as a client (tests, benchmark).
+* :mod:`~gantry_sb3.bridge.client`: the built-in line as a client (tests, benchmark), over
+  :mod:`~gantry_sb3.bridge.wire`, a small keep-alive HTTP/1.1 client.
 
-Needs the ``[bridge]`` extra (FastAPI, uvicorn, httpx).
+The server needs the ``[bridge]`` extra (FastAPI, uvicorn); the clients need no HTTP
+package.
 """

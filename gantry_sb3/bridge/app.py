@@ -1,8 +1,10 @@
 """The FastAPI app: the contract's three routes over an :class:`ExternalLink`.
 
 Each route checks its body (pydantic, then the line's names and ranges), hands the request to
-the link and awaits the answer that the line's thread sends back (an asyncio future resolved
-from that thread), so one event loop serves every connection without blocking. Refusals are
+the link and waits for the answer that the line's thread sends back: up to ``SYNC_WAIT`` in the
+loop's thread itself, then as an asyncio future resolved from the line's thread, so one event
+loop serves every connection. ``POST /v1/query_agent``, every decision of the twin, takes a lean
+path past FastAPI's machinery when its body is well formed (:class:`BridgeApp`). Refusals are
 one line, ``{"error": "..."}``: 400 malformed JSON, 401 a missing or wrong bearer token, 404 an
 unknown episode, 409 a loader that is not due or a request the episode contradicts, 422 a body
 that does not fit the contract or the line, 503 when the server is stopping or the learner gave
