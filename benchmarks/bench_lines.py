@@ -94,6 +94,47 @@ def parse_overrides(items: list[str], section: str) -> dict[str, dict[str, Any]]
     return {section: values} if values else {}
 
 
+def validations(run: Path) -> list[tuple[int, float]]:
+    """(episode, validated throughput) of a run, from its TensorBoard log."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    points: dict[int, float] = {}
+    for folder in sorted((run / "tensorboard").glob("line*")):
+        acc = EventAccumulator(str(folder))
+        acc.Reload()
+        if "line/validated_throughput_per_hour" in acc.Tags()["scalars"]:
+            for ev in acc.Scalars("line/validated_throughput_per_hour"):
+                points[ev.step] = ev.value
+    return sorted(points.items())
+
+
+def rule_on_validation(run: Path) -> float:
+    """The better rule's throughput on the run's own validation episodes (its seeds, length)."""
+    from gantry_sb3.config.run import load_run_config
+    from gantry_sb3.learning.evaluation import run_episodes
+    from gantry_sb3.learning.trainer import VALIDATION_SEED
+    from gantry_sb3.wrappers.advice import GUIDE_RULES
+
+    cfg = load_run_config(config=run / "config.yaml")
+    t = cfg.training
+    return max(
+        run_episodes(
+            cfg.line, rule(), t.validation_episodes, t.validation_minutes / 60.0, VALIDATION_SEED
+        ).throughput_per_hour.mean
+        for rule in GUIDE_RULES.values()
+    )
+
+
+def episodes_to_rule(run: Path) -> int | None:
+    """The first episode whose validation reached the better rule on the same episodes."""
+    try:
+        target = rule_on_validation(run)
+        # TensorBoard keeps float32: 65.666664 is the 65.666667 of three episodes
+        return next((e for e, v in validations(run) if v >= target - 1e-3), None)
+    except (OSError, ValueError, KeyError):
+        return None
+
+
 def _mean(values: list[float]) -> float:
     return sum(values) / len(values)
 
@@ -125,6 +166,7 @@ def entry_summary(runs: list[dict[str, Any]]) -> dict[str, Any] | None:
         if any(b > 0 for b in best)
         else float("nan"),
         "wall": _mean([r["train_wall"] for r in done]),
+        "to_rule": [episodes_to_rule(Path(r["run"])) for r in done],
     }
 
 
@@ -134,7 +176,8 @@ def table(
     head = (
         "| line | what | seeds | learned best /h: mean (worst) | final /h: mean (worst) | FIFO /h "
         "| heuristic /h | vs best rule | seeds beating it | final ÷ best (worst seed) | bound /h "
-        "| train wall /run |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n"
+        "| train wall /run | validation reaches the rule at episode |\n"
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
     )
     rows = []
     summaries = {}
@@ -144,14 +187,15 @@ def table(
         if sm is None:
             failed = [r for r in runs if "error" in r]
             why = f"failed: {failed[0]['error']}" if failed else "not run yet"
-            rows.append(f"| {e.label} | {e.study} | 0 | {why} | | | | | | | | |")
+            rows.append(f"| {e.label} | {e.study} | 0 | {why} | | | | | | | | | |")
             continue
         summaries[e.label] = sm
         rows.append(
             f"| {e.label} | {e.study} | {sm['seeds']} | {sm['best']:.1f} ({sm['worst']:.1f}) "
             f"| {sm['final']:.1f} ({sm['worst_final']:.1f}) | {sm['fifo']:.1f} | {sm['heuristic']:.1f} "
             f"| {sm['vs_rule']:+.1f}% | {sm['beat']} of {sm['seeds']} | {sm['final_of_best']:.3f} "
-            f"| {sm['bound']:.1f} | {sm['wall']:.0f} s |"
+            f"| {sm['bound']:.1f} | {sm['wall']:.0f} s "
+            f"| {', '.join('never' if x is None else str(x) for x in sm['to_rule'])} |"
         )
     return head + "\n".join(rows) + "\n\n" + targets(entries, summaries)
 
