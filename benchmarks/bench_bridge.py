@@ -265,10 +265,14 @@ def training(episodes: int, minutes: float) -> None:
     decisions = sum(
         int(r["actions_0"]) + int(r["actions_1"]) for r in rows(a)
     )  # one query per decision
+    t0 = time.perf_counter()  # the client's start alone: Python and its imports
+    subprocess.run([sys.executable, "-c", "import gantry_sb3.bridge.client"], check=True, cwd=ROOT)
+    start = time.perf_counter() - t0
     print(
         f"training {episodes} episodes of {minutes:g} min ({decisions} decisions): in-process "
         f"{in_process:.1f} s, over HTTP {over_http:.1f} s (client start included) = "
-        f"{over_http / in_process:.2f}x; metrics.csv the same: {same}"
+        f"{over_http / in_process:.2f}x; without the client's start ({start:.1f} s) "
+        f"{(over_http - start) / in_process:.2f}x; metrics.csv the same: {same}"
     )
 
 
