@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import csv
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -239,16 +240,17 @@ def training(episodes: int, minutes: float) -> None:
 
     a = RunDirectory(tmp / "in_process")
     a.create(overwrite=False, config_text=cfg.to_yaml())
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     Trainer(cfg, a).run()
-    in_process = time.perf_counter() - t0
+    in_process, in_process_cpu = time.perf_counter() - t0, time.process_time() - c0
 
     b = RunDirectory(tmp / "http")
     b.create(overwrite=False, config_text=cfg.to_yaml())
     link = ExternalLink(cfg.line, timeout=60, episode_seconds=cfg.env.episode_seconds)
     trainer = Trainer(cfg, b, external=link)
     http = HttpServer(create_app(link), bind("127.0.0.1", 0)).start()
-    t0 = time.perf_counter()
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0, c0 = time.perf_counter(), time.process_time()
     client = subprocess.Popen(
         [sys.executable, "-m", "gantry_sb3.bridge.client", "--url", http.url, "-p", PRESET],
         stdout=subprocess.DEVNULL,
@@ -260,7 +262,9 @@ def training(episodes: int, minutes: float) -> None:
         link.close()
         http.stop()
         client.wait(60)
-    over_http = time.perf_counter() - t0
+    over_http, server_cpu = time.perf_counter() - t0, time.process_time() - c0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    client_cpu = after.ru_utime + after.ru_stime - children.ru_utime - children.ru_stime
     same = rows(a) == rows(b)
     decisions = sum(
         int(r["actions_0"]) + int(r["actions_1"]) for r in rows(a)
@@ -273,6 +277,12 @@ def training(episodes: int, minutes: float) -> None:
         f"{in_process:.1f} s, over HTTP {over_http:.1f} s (client start included) = "
         f"{over_http / in_process:.2f}x; without the client's start ({start:.1f} s) "
         f"{(over_http - start) / in_process:.2f}x; metrics.csv the same: {same}"
+    )
+    print(
+        f"training CPU time (steadier than wall time on a shared machine): in-process "
+        f"{in_process_cpu:.1f} s, over HTTP {server_cpu + client_cpu:.1f} s (server "
+        f"{server_cpu:.1f} s + client {client_cpu:.1f} s, its start included) = "
+        f"{(server_cpu + client_cpu) / in_process_cpu:.2f}x"
     )
 
 

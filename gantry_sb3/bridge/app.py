@@ -79,7 +79,7 @@ _ERRORS: dict[int | str, dict[str, Any]] = {
 
 
 _NO_ANSWER = object()  # what a query's future is settled with when the learner does not answer
-SYNC_WAIT = 0.01  # seconds the loop's thread waits for an answer itself (see answer())
+SYNC_WAIT = 0.002  # seconds the loop's thread waits for an answer itself (see answer())
 
 
 def _settle(future: asyncio.Future[Any], value: Any) -> None:
