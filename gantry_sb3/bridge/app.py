@@ -108,10 +108,10 @@ Lean = Callable[[Scope, bytes], Awaitable["tuple[int, bytes] | None"]]
 class BridgeApp(FastAPI):
     """FastAPI, with ``POST /v1/query_agent`` (every decision of the twin) on a lean path.
 
-    The lean path reads the body, parses it once (``json.loads``) and validates it with the
-    contract's own pydantic model, then answers with bytes made once per action: FastAPI's
-    routing, dependency solving and response model cost several times the rest of a round
-    trip. A body it does not take (not JSON, off the schema, a missing or wrong token) goes on
+    The lean path reads the body, parses and validates it in one pass with the contract's own
+    pydantic model (``model_validate_json``), then answers with bytes made once per action:
+    FastAPI's routing, dependency solving and response model cost more than the rest of a
+    round trip together. A body it does not take (not JSON, off the schema, a missing or wrong token) goes on
     to FastAPI unchanged, so every refusal is FastAPI's, word for word, and ``/docs`` shows the
     route as declared.
     """
