@@ -313,13 +313,13 @@ class AgentClient:
     def __init__(self, url: str, token: str | None = None, transport=None) -> None:
         auth = {"Authorization": f"Bearer {token}"} if token else {}
         self.headers = {"Content-Type": "application/json", **auth}
-        # One request at a time: every decision waits for its answer.
-        self.http = http.client.HTTPConnection(urlsplit(url).netloc, timeout=30.0)
+        u = urlsplit(url)  # one connection, one request at a time: every decision waits
+        self.http, self.path = http.client.HTTPConnection(u.netloc, timeout=30), u.path.rstrip("/")
         self.send = transport or self.send_http
         self.n_actions = 0
 
     def send_http(self, route: str, body: bytes, headers: dict) -> tuple[int, str, str]:
-        self.http.request("POST", route, body, headers)
+        self.http.request("POST", self.path + route, body, headers)
         r = self.http.getresponse()
         return r.status, r.getheader("content-type", ""), r.read().decode()
 
