@@ -29,20 +29,20 @@ class _Model:
 def test_validated_selection_keeps_the_maximum(tmp_path: Path) -> None:
     stats = run_episode(make_line(LineConfig(), 0), FifoController(), 600.0)
     model = _Model()
-    scores = iter([10.0, 30.0, 20.0, 30.0])  # validations at episodes 2, 4, 6, 8
+    scores = iter([10.0, 30.0, 20.0, 30.0, 25.0])  # validations at episodes 2, 4, 6, 8, 10
     run = RunDirectory(tmp_path / "run")
     run.root.mkdir()
     rec = EpisodeRecorder(
-        run, [model], 2, target_episodes=8, validate=lambda: next(scores), validate_every=2,
+        run, [model], 2, target_episodes=10, validate=lambda: next(scores), validate_every=2,
         tensorboard=False,
     )  # fmt: skip
-    for e in range(8):
+    for e in range(10):
         model.version = e + 1
         rec.report(0, e, stats, 0.0)
     rec.close()
-    assert rec.best_score == 30.0 and rec.best_episode == 4  # the tie at 8 keeps the earlier
-    assert run.model_path(0, "best").read_text() == "4"
-    assert rec.last_validation == (8, 30.0)
+    assert rec.best_score == 30.0 and rec.best_episode == 8  # the tie at 8 takes the later
+    assert run.model_path(0, "best").read_text() == "8"
+    assert rec.last_validation == (10, 25.0)
 
 
 def test_moving_average_selection_stays_as_the_option(tmp_path: Path) -> None:

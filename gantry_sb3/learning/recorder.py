@@ -195,14 +195,17 @@ class EpisodeRecorder:
             self._save_best(score, actions, e)
 
     def _validate(self, e: int) -> None:
-        """Validate the current models; keep them as best if they beat every earlier validation."""
+        """Validate the current models; keep them as best if no earlier validation beat them."""
         assert self.validate is not None
         score = float(self.validate())
         self.last_validation = (e, score)
         if self._tb is not None:
             self._tb.add_scalar("line/validated_throughput_per_hour", score, e)
             self._tb.flush()
-        if score > self.best_score:  # ties keep the earlier model
+        # Ties take the later model: it plays the validation alike after more training. A
+        # rule-anchored learner validates alike all run, and its model of episode 50 fell 4%
+        # below its final one on 50 other episodes (g3-stoch-fail, g3-stoch-overhead).
+        if score >= self.best_score:
             self._save_best(score, np.inf, e)
 
     def _save_best(self, score: float, actions: float, e: int) -> None:
