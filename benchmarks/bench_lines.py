@@ -125,14 +125,16 @@ def rule_on_validation(run: Path) -> float:
     )
 
 
-def episodes_to_rule(run: Path) -> int | None:
-    """The first episode whose validation reached the better rule on the same episodes."""
+def episodes_to_rule(run: Path) -> str:
+    """The first episode whose validation reached the better rule on the same episodes
+    ('never', or 'n/a' when the run's config or log cannot be read)."""
     try:
         target = rule_on_validation(run)
         # TensorBoard keeps float32: 65.666664 is the 65.666667 of three episodes
-        return next((e for e, v in validations(run) if v >= target - 1e-3), None)
+        first = next((e for e, v in validations(run) if v >= target - 1e-3), None)
     except (OSError, ValueError, KeyError):
-        return None
+        return "n/a"
+    return "never" if first is None else str(first)
 
 
 def _mean(values: list[float]) -> float:
@@ -195,7 +197,7 @@ def table(
             f"| {sm['final']:.1f} ({sm['worst_final']:.1f}) | {sm['fifo']:.1f} | {sm['heuristic']:.1f} "
             f"| {sm['vs_rule']:+.1f}% | {sm['beat']} of {sm['seeds']} | {sm['final_of_best']:.3f} "
             f"| {sm['bound']:.1f} | {sm['wall']:.0f} s "
-            f"| {', '.join('never' if x is None else str(x) for x in sm['to_rule'])} |"
+            f"| {', '.join(sm['to_rule'])} |"
         )
     return head + "\n".join(rows) + "\n\n" + targets(entries, summaries)
 
@@ -241,6 +243,9 @@ def main() -> None:
     p.add_argument("--agent", nargs="*", default=[], help="agent overrides key=value (ablations)")
     p.add_argument("--env", nargs="*", default=[], help="env overrides key=value (ablations)")
     p.add_argument("--fresh", action="store_true")
+    p.add_argument(
+        "--report", action="store_true", help="write the table of the finished runs; train none"
+    )
     p.add_argument("--out", default="runs/lines")
     p.add_argument("--docs", default="docs/results-lines.md")
     args = p.parse_args()
@@ -277,6 +282,33 @@ def main() -> None:
     started = time.perf_counter()
     results: dict[tuple[int, int], dict[str, Any]] = {}
     cmd = "python benchmarks/bench_lines.py " + shlex.join(sys.argv[1:])
+
+    def write() -> str:
+        load = os.getloadavg()[0]
+        text = (
+            "# Learned control against the rules: generated lines and presets\n\n"
+            f"Produced by `{cmd}` on {time.strftime('%Y-%m-%d')}: {len(results)} of {len(jobs)} "
+            f"runs done, {(time.perf_counter() - started) / 60:.1f} min wall with {args.jobs} "
+            f"jobs, {platform.machine()} ({os.cpu_count()} cores), 1-min load {load:.1f} at the "
+            f"last write. Overrides: {json.dumps(overrides) if overrides else 'none (defaults)'}. "
+            f"Validation: {args.val_episodes} greedy masked episodes of {args.val_hours:g} h "
+            "(seeds 10000...), the same seeds for FIFO and the heuristic; 'vs best rule' is the "
+            "mean validated best over the seeds against the better of FIFO and the heuristic.\n\n"
+            + table(entries, results, args.seeds)
+        )
+        docs.write_text(text)
+        return text
+
+    if args.report:
+        for k, s in jobs:
+            cached = suite.cached_result(entries[k], args, s)
+            if cached is not None:
+                # The run directory as seen from here (it was recorded relative to its cwd)
+                cached["run"] = str(Path(args.out) / Path(cached["run"]).name)
+                results[k, s] = cached
+        print(write())
+        return
+    text = write()
     with ThreadPoolExecutor(max_workers=args.jobs) as pool:
         futures = {pool.submit(suite.run_entry, entries[k], args, s): (k, s) for k, s in jobs}
         for fut in as_completed(futures):
@@ -284,19 +316,7 @@ def main() -> None:
             r = results[k, s] = fut.result()
             status = r.get("error") or f"best {r['best']['throughput_per_hour']['mean']:.1f}/h"
             print(f"{entries[k].label} (seed {s}): {status}", flush=True)
-            load = os.getloadavg()[0]
-            text = (
-                "# Learned control against the rules: generated lines and presets\n\n"
-                f"Produced by `{cmd}` on {time.strftime('%Y-%m-%d')}: {len(results)} of {len(jobs)} "
-                f"runs done, {(time.perf_counter() - started) / 60:.1f} min wall with {args.jobs} "
-                f"jobs, {platform.machine()} ({os.cpu_count()} cores), 1-min load {load:.1f} at the "
-                f"last write. Overrides: {json.dumps(overrides) if overrides else 'none (defaults)'}. "
-                f"Validation: {args.val_episodes} greedy masked episodes of {args.val_hours:g} h "
-                "(seeds 10000...), the same seeds for FIFO and the heuristic; 'vs best rule' is the "
-                "mean validated best over the seeds against the better of FIFO and the heuristic.\n\n"
-                + table(entries, results, args.seeds)
-            )
-            docs.write_text(text)
+            text = write()
     print(text)
 
 
