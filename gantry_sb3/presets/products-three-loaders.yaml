@@ -15,3 +15,15 @@ line:
     Station_D: [B]
     Station_G: [A]
     Station_H: [B]
+# The rule-anchored learner (docs/results-lines.md): here the study's DQN lost to FIFO on all 3
+# seeds (best 136.0, 122.0, 143.5 vs 153.5; two finals stalled at 0.5-1.0/h), these options
+# validated at FIFO's 153.5 on all 3, finals equal (docs/results-products.md).
+env:
+  rule_hint: [fifo, heuristic]
+agent:
+  guide_rule: auto
+  pretrain_steps: 2000
+  margin_loss_weight: 1.0
+  margin_loss_final: 1.0
+  keep_demonstrations: true
+  rule_share: 0.5
