@@ -96,15 +96,17 @@ def test_the_hint_extends_the_observation_and_names_its_features() -> None:
     names = hinted.observation.describe()
     assert names[: plain.observation.size] == plain.observation.describe()
     assert names[-1] == "fifo advises wait"
-    g_plain, g_hint = GlobalDecision(line, EnvConfig()), GlobalDecision(
-        line, EnvConfig(rule_hint=("fifo",))
+    g_plain, g_hint = (
+        GlobalDecision(line, EnvConfig()),
+        GlobalDecision(line, EnvConfig(rule_hint=("fifo",))),
     )
     assert g_hint.size == g_plain.size + g_plain.n_actions == len(g_hint.describe())
 
 
 def test_one_advisor_per_line_and_rule() -> None:
-    a, b = Line(load_line_config("exp2-restricted"), seed=0), Line(
-        load_line_config("exp2-restricted"), seed=0
+    a, b = (
+        Line(load_line_config("exp2-restricted"), seed=0),
+        Line(load_line_config("exp2-restricted"), seed=0),
     )
     assert RuleAdvisor.shared(a, "fifo") is RuleAdvisor.shared(a, "fifo")
     assert RuleAdvisor.shared(a, "fifo") is not RuleAdvisor.shared(b, "fifo")
@@ -114,3 +116,34 @@ def test_one_advisor_per_line_and_rule() -> None:
 def test_a_rule_named_twice_is_refused() -> None:
     with pytest.raises(ValueError, match="twice"):
         EnvConfig(rule_hint=("fifo", "fifo"))
+
+
+def test_update_allows_the_advice_as_observe_does() -> None:
+    # The mask an env reports after update() must be the one the hinted observation was built on
+    # bench_lines' g3-det-overlap, where FIFO inside the plain mask falls from 79 to 4 parts/h
+    config = generate_line(9104, loaders=3, overlap=True, stochastic=False, failures=False)
+    line = Line(config, seed=0)
+    line.reset(0)
+    env = EnvConfig(rule_hint=("fifo",))
+    decisions = [LoaderDecision(line, i, env) for i in range(line.n_loaders)]
+
+    class Check:
+        widened = 0
+
+        def reset(self, line: Line) -> None:
+            pass
+
+        def decide(self, line: Line, loader: int) -> int:
+            d = decisions[loader]
+            obs = d.observe()
+            seen = d.action_mask()
+            d.update()
+            assert (d.action_mask() == seen).all()
+            d.rules.update()  # the restrictions alone
+            Check.widened += int((seen & ~d.rules.mask).any())
+            d.update()
+            advice = obs[d.observation.base.size :]  # follow FIFO
+            return d.actions.to_global[int(np.argmax(advice))]
+
+    line.run(Check(), 1800.0)
+    assert Check.widened > 0, "the advice never needed the mask widened on this line"

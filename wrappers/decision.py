@@ -65,13 +65,14 @@ class LoaderDecision:
         self.observation: Observation | HintedObservation = make_observation(
             cfg.observation, line, loader
         )
-        if cfg.rule_hint:  # the rules' advice as features (see gantry_sb3.wrappers.advice)
-            hints = [RuleAdvisor.shared(line, name) for name in cfg.rule_hint]
+        # The rules' advice as features (see gantry_sb3.wrappers.advice)
+        self._hints = [RuleAdvisor.shared(line, name) for name in cfg.rule_hint]
+        if self._hints:
             self.observation = HintedObservation(
                 self.observation,
                 list(cfg.rule_hint),
                 self.actions.names,
-                lambda: self._refresh_and_advise(hints),
+                lambda: self._refresh_and_advise(self._hints),
             )
         self.penalty = float(cfg.penalty)
         self.rule: RuleAdvisor | None = None  # see advise()
@@ -100,8 +101,12 @@ class LoaderDecision:
         )
 
     def update(self) -> None:
-        """Refresh the masks for the line's current state."""
-        self.rules.update()
+        """Refresh the masks for the line's current state (with hints, the advised actions
+        allowed, as in the observation)."""
+        if self._hints:
+            self._refresh_and_advise(self._hints)
+        else:
+            self.rules.update()
 
     def observe(self) -> np.ndarray:
         """The observation of the line's current state; refreshes the masks too."""
