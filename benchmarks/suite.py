@@ -281,6 +281,9 @@ def report(
     )
     return (
         "# Results\n\n"
+        "See also: [results-products.md](results-products.md) (the product and kinematic presets, "
+        "3 seeds each, issue 16) and [results-lines.md](results-lines.md) (generated lines and the "
+        "rule-anchored learner, issue 12).\n\n"
         f"Produced by `{cmd}` on {time.strftime('%Y-%m-%d')} ({status}): {platform.machine()} "
         f"({os.cpu_count()} cores), Python {platform.python_version()}. This invocation: "
         f"{wall / 60:.1f} min wall with {args.jobs} jobs in parallel, {len(fresh)} runs trained"
