@@ -435,8 +435,12 @@ def test_the_openapi_document_is_the_contract() -> None:
 
 
 # ---------------------------------------------------------------------------------- serve
-def test_served_models_play_as_in_evaluate() -> None:
-    """Greedy, masked models answering the built-in line over HTTP reach evaluate's figures."""
+@pytest.mark.parametrize(
+    "env", [{}, {"rule_hint": ["fifo", "heuristic"]}], ids=["study", "rule-hints"]
+)
+def test_served_models_play_as_in_evaluate(env: dict[str, Any]) -> None:
+    """Greedy, masked models answering the built-in line over HTTP reach evaluate's figures
+    (with rule hints, the advice is computed on our side from the twin's STATE)."""
     from stable_baselines3.common.vec_env import DummyVecEnv
 
     from gantry_sb3.bridge.server import HttpServer, bind
@@ -445,7 +449,7 @@ def test_served_models_play_as_in_evaluate() -> None:
     from gantry_sb3.learning.models import build_model
     from gantry_sb3.wrappers import AgentView, SharedLine
 
-    cfg = load_run_config("exp2-restricted", None, {"agent": {"buffer_size": 100}})
+    cfg = load_run_config("exp2-restricted", None, {"agent": {"buffer_size": 100}, "env": env})
     shared = SharedLine(cfg.line, cfg.env, seed=0)
     views = [AgentView(shared, i) for i in range(2)]
     models = [
