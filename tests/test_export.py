@@ -59,6 +59,7 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
         "sb3-dqn": train_tiny(base / "sb3dqn", agent={"algo": "sb3-dqn"}),
         "sarl": train_tiny(base / "sarl", training={"sarl": True}),
         "anticipating": train_tiny(base / "anticipating", env={"observation": "anticipating"}),
+        "rule-hints": train_tiny(base / "hints", env={"rule_hint": ["fifo", "heuristic"]}),
     }
 
 
@@ -79,7 +80,7 @@ def session(ort: Any, path: Path) -> Any:
     return ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
 
 
-@pytest.mark.parametrize("algo", ["dqn", "maskable-ppo", "sb3-dqn", "anticipating"])
+@pytest.mark.parametrize("algo", ["dqn", "maskable-ppo", "sb3-dqn", "anticipating", "rule-hints"])
 def test_onnx_models_decide_as_the_torch_models(
     runs: dict[str, Path], tmp_path: Path, algo: str
 ) -> None:
@@ -90,7 +91,7 @@ def test_onnx_models_decide_as_the_torch_models(
     assert "same action on 100.0%" in stdout
     manifest = json.loads((out / "export.json").read_text())
     assert manifest["format"] == "gantry-sb3 onnx export"
-    assert manifest["algo"] == ("dqn" if algo == "anticipating" else algo)
+    assert manifest["algo"] == ("dqn" if algo in ("anticipating", "rule-hints") else algo)
     assert sorted(p.name for p in out.iterdir()) == ["agent_0.onnx", "agent_1.onnx", "export.json"]
     scores = "logits" if algo == "maskable-ppo" else "q_values"
     assert [o["name"] for o in manifest["outputs"]] == [
@@ -115,6 +116,8 @@ def test_onnx_models_decide_as_the_torch_models(
         if algo == "anticipating":
             assert "Conveyor_In.queue" in entry["observation_features"] or i == 1
             assert any(f.endswith(".remaining") for f in entry["observation_features"])
+        if algo == "rule-hints":  # the advice blocks end the observation
+            assert entry["observation_features"][-1] == "heuristic advises wait"
     compared = 0
     for _ in range(400):
         loader = line.next_request(3600.0)

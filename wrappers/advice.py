@@ -161,18 +161,14 @@ class HintedObservation:
         """Feature names, in vector order."""
         return list(self._names)
 
-    def hint(self) -> np.ndarray:
-        """The one-hot blocks alone for the current request (a fresh array)."""
+    def build(self) -> np.ndarray:
+        """The observation of the line's current state with the advice (a fresh array)."""
         hint = self._hint
         hint.fill(0.0)
         for k, action in enumerate(self._advise()):
             if action >= 0:
                 hint[k * self._n_actions + action] = 1.0
-        return hint.copy()
-
-    def build(self) -> np.ndarray:
-        """The observation of the line's current state with the advice (a fresh array)."""
-        return np.concatenate((self.base.build(), self.hint()))
+        return np.concatenate((self.base.build(), hint))  # a copy of both
 
 
 __all__ = [
