@@ -628,11 +628,11 @@ def test_unguided_model_is_the_studys() -> None:
     [
         (
             {"rule_share": 0.2},
-            "rule_share, margin_loss_weight, pretrain_steps and keep_demonstrations need a guide_rule",
+            "keep_demonstrations and rule_guard need a guide_rule",
         ),
         (
             {"margin_loss_weight": 1.0},
-            "rule_share, margin_loss_weight, pretrain_steps and keep_demonstrations need a guide_rule",
+            "keep_demonstrations and rule_guard need a guide_rule",
         ),
         ({"guide_rule": "fifo", "algo": "maskable-ppo"}, "guide_rule needs algo dqn"),
         (
@@ -641,8 +641,12 @@ def test_unguided_model_is_the_studys() -> None:
         ),
         ({"guide_rule": "fifo", "rule_share": 1.5}, "rule_share"),
         ({"guide_rule": "planner"}, "guide_rule"),
-        ({"pretrain_steps": 100}, "pretrain_steps and keep_demonstrations need a guide_rule"),
-        ({"keep_demonstrations": True}, "keep_demonstrations need a guide_rule"),
+        (
+            {"pretrain_steps": 100},
+            "pretrain_steps, keep_demonstrations and rule_guard need a guide_rule",
+        ),
+        ({"keep_demonstrations": True}, "keep_demonstrations and rule_guard need a guide_rule"),
+        ({"rule_guard": True}, "rule_guard need a guide_rule"),
         (
             {"guide_rule": "fifo", "margin_loss_weight": 0.5, "margin_loss_final": 1.0},
             "margin_loss_final must be at most margin_loss_weight",
@@ -668,6 +672,7 @@ def test_config_options_are_documented() -> None:
         "margin_loss_final",
         "pretrain_steps",
         "keep_demonstrations",
+        "rule_guard",
     ):
         assert fields[name].description, name
 

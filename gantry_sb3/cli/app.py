@@ -15,6 +15,7 @@ from gantry_sb3.cli.bound import bound_command
 from gantry_sb3.cli.evaluate import evaluate_command
 from gantry_sb3.cli.export import export_command
 from gantry_sb3.cli.generate import generate_command
+from gantry_sb3.cli.guard import guard_command
 from gantry_sb3.cli.plot import plot_command
 from gantry_sb3.cli.presets import presets_command
 from gantry_sb3.cli.replay import replay_command
@@ -36,6 +37,7 @@ app.command("generate")(generate_command)
 app.command("train")(train_command)
 app.command("evaluate")(evaluate_command)
 app.command("export")(export_command)
+app.command("guard")(guard_command)
 app.command("serve")(serve_command)
 app.command(
     "plot",

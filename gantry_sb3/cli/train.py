@@ -8,8 +8,9 @@ simulator speaking the contract of ``docs/bridge.md`` instead of the built-in li
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, get_args
+from typing import TYPE_CHECKING, Annotated, Any, get_args
 
 import typer
 
@@ -26,6 +27,23 @@ if TYPE_CHECKING:
 
 Mode = choice_enum("Mode", get_args(TrainingConfig.model_fields["mode"].annotation))
 Algo = choice_enum("Algo", get_args(AgentConfig.model_fields["algo"].annotation))
+
+
+def guard_summary(choices: dict[str, Any]) -> str:
+    """One line per guarded model set of guard.json: what the calibration chose."""
+    lines = []
+    for which, c in choices.items():
+        tried = ", ".join(f"{k} {v:.1f}" for k, v in c["tried"].items())
+        if c["quantile"] is None:
+            chose = f"follows {c['rule']} wherever it advises"
+        else:
+            share = max(c["deviation_share"]) * 100
+            chose = (
+                f"deviates from {c['rule']} where its Q leads by more than the q{c['quantile']:g}"
+                f" threshold (up to {share:.1f}% of advised decisions)"
+            )
+        lines.append(f"rule guard, {which}: {chose}; validated /h: {tried}")
+    return "\n".join(lines)
 
 
 def train_command(
@@ -307,6 +325,9 @@ def _train(
         typer.echo(
             f"done: {rec.episode} episodes in {rec.wall_seconds:.0f} s; {best}; models in {run.root}"
         )
+        guard = run.root / "guard.json"
+        if cfg.agent.rule_guard and guard.is_file():
+            typer.echo(guard_summary(json.loads(guard.read_text(encoding="utf-8"))))
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)

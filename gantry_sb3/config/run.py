@@ -15,6 +15,7 @@ from pydantic import (
     NonNegativeInt,
     PositiveFloat,
     PositiveInt,
+    ValidationError,
     model_validator,
 )
 
@@ -117,6 +118,13 @@ class AgentConfig(_Strict):
         description="with a guide_rule: gradient steps on the warm-up's transitions alone when "
         "learning_starts is reached, before the first learned action (DQfD's pre-training)",
     )
+    rule_guard: bool = Field(
+        default=False,
+        description="with a guide_rule: after training, best and final models follow the guide "
+        "rule's advice unless their Q-values lead it by more than a threshold chosen on "
+        "validation episodes (from the learned policy to the rule itself); needs the rule "
+        "in env.rule_hint",
+    )
     ppo_learning_rate: PositiveFloat = 3e-4
     ppo_n_steps: PositiveInt = 1024
     ppo_batch_size: PositiveInt = 64
@@ -131,10 +139,11 @@ class AgentConfig(_Strict):
                 or self.margin_loss_weight > 0
                 or self.pretrain_steps > 0
                 or self.keep_demonstrations
+                or self.rule_guard
             ):
                 raise ValueError(
-                    "rule_share, margin_loss_weight, pretrain_steps and keep_demonstrations "
-                    "need a guide_rule"
+                    "rule_share, margin_loss_weight, pretrain_steps, keep_demonstrations and "
+                    "rule_guard need a guide_rule"
                 )
             return self
         if self.algo != "dqn":
@@ -185,6 +194,19 @@ class RunConfig(_Strict):
     agent: AgentConfig = AgentConfig()
     training: TrainingConfig = TrainingConfig()
 
+    @model_validator(mode="after")
+    def _check_guard_advice(self) -> RunConfig:
+        if self.agent.rule_guard:
+            rule = self.agent.guide_rule
+            needed = ["fifo", "heuristic"] if rule == "auto" else [rule]
+            missing = [r for r in needed if r not in self.env.rule_hint]
+            if missing:
+                raise ValueError(
+                    f"agent.rule_guard reads the guide rule's advice from the observation: "
+                    f"env.rule_hint must name {', '.join(missing)}"
+                )
+        return self
+
     @property
     def n_agents(self) -> int:
         """Models the run trains: one per loader, or one for the whole line (``training.sarl``)."""
@@ -219,7 +241,11 @@ def load_run_config(
     for name, model in SECTION_MODELS.items():
         sections[name] = validate_section(model, data, name, origin)
         _require_finite(sections[name].model_dump(), name, origin)
-    return RunConfig(**sections)
+    try:
+        return RunConfig(**sections)
+    except ValidationError as exc:  # a rule across sections
+        reasons = "; ".join(str(e["msg"]).removeprefix("Value error, ") for e in exc.errors())
+        raise ConfigError(f"{origin}: {reasons}") from exc
 
 
 def _require_finite(value: Any, loc: str, origin: str) -> None:

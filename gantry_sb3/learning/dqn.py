@@ -59,6 +59,7 @@ from gantry_sb3.learning.demonstrations import (
     rule_guided_actions,
 )
 from gantry_sb3.learning.fast_policy import NumpyQNetwork
+from gantry_sb3.learning.guard import RuleGuard
 from gantry_sb3.wrappers.info_keys import (
     ACTION_MASK,
     DURATION,
@@ -526,6 +527,9 @@ class MaskedDQN(DQN):
         self._env_has_masks = False
         self._fast_q: NumpyQNetwork | None = None
         self._policy_parameters: list[th.nn.Parameter] = []
+        # Set after training by agent.rule_guard's calibration (saved with the model); None:
+        # greedy steps take the learned argmax, as in the study
+        self.rule_guard: RuleGuard | None = None
 
         if _init_setup_model:
             self._setup_model()
@@ -734,7 +738,10 @@ class MaskedDQN(DQN):
         # the hard mask makes "never a disallowed action" hold regardless
         fast_q = self._fast_q
         scores = (fast_q(obs) if fast_q is not None else self._q_values(obs)) - restrictions.penalty
-        return np.where(restrictions.allowed, scores, -np.inf).argmax(axis=1)
+        scores = np.where(restrictions.allowed, scores, -np.inf)
+        greedy = scores.argmax(axis=1)
+        guard = self.rule_guard
+        return greedy if guard is None else guard.choose(obs, scores, greedy)
 
     def _q_values(self, obs: np.ndarray) -> np.ndarray:
         """Q(s, ·; θ) for a batch of observations, as numpy."""

@@ -48,6 +48,7 @@ from gantry_sb3.config.files import ConfigError
 from gantry_sb3.config.line import LineConfig
 from gantry_sb3.config.run import RunConfig, run_config_from_file
 from gantry_sb3.learning.evaluation import check_spaces, load_agent, zip_algo
+from gantry_sb3.learning.guard import RuleGuard
 from gantry_sb3.learning.players import accepts_masks
 from gantry_sb3.learning.rundir import RunDirectory
 from gantry_sb3.sim.backend import LineBackend
@@ -108,15 +109,25 @@ class MaskedScores(th.nn.Module):
     :param scores: observation [batch, n_features] -> scores [batch, n_actions]
     :param to_global: global action id of each of the agent's actions
     :param mask_dtype: ``bool`` (True = allowed) or ``float`` (above 0.5 = allowed)
+    :param guard: the model's rule guard (``agent.rule_guard``), applied as in ``predict``:
+        the advised action of the observation's advice block unless the greedy one leads it
+        by more than the threshold
     """
 
     def __init__(
-        self, scores: th.nn.Module, to_global: list[int], mask_dtype: MaskDtype = "bool"
+        self,
+        scores: th.nn.Module,
+        to_global: list[int],
+        mask_dtype: MaskDtype = "bool",
+        guard: RuleGuard | None = None,
     ) -> None:
         super().__init__()
         self.scores = scores
         self.float_mask = mask_dtype == "float"
         self.register_buffer("to_global", th.tensor(to_global, dtype=th.int64))
+        self.guard_offset = guard.offset if guard is not None else None
+        threshold = guard.threshold if guard is not None else 0.0
+        self.register_buffer("guard_threshold", th.tensor(threshold, dtype=th.float32))
 
     def forward(
         self, observation: th.Tensor, action_mask: th.Tensor
@@ -127,7 +138,20 @@ class MaskedScores(th.nn.Module):
         allowed = allowed | ~allowed.any(dim=1, keepdim=True)
         masked = th.where(allowed, scores, th.full_like(scores, float("-inf")))
         action = masked.argmax(dim=1)  # the first of equal maxima, as numpy's argmax
+        if self.guard_offset is not None:
+            action = self._guarded(observation, masked, action)
         return scores, masked, action, self.to_global[action]
+
+    def _guarded(self, observation: th.Tensor, masked: th.Tensor, greedy: th.Tensor) -> th.Tensor:
+        # RuleGuard.choose in torch ops
+        assert self.guard_offset is not None
+        advice = observation[:, self.guard_offset : self.guard_offset + masked.shape[1]]
+        advised = advice.argmax(dim=1, keepdim=True)
+        advised_score = masked.gather(1, advised).squeeze(1)
+        has = (advice.gather(1, advised).squeeze(1) > 0.5) & th.isfinite(advised_score)
+        lead = masked.gather(1, greedy.unsqueeze(1)).squeeze(1) - advised_score
+        follow = has & (lead <= self.guard_threshold)
+        return th.where(follow, advised.squeeze(1), greedy)
 
 
 class _QValues(th.nn.Module):
@@ -468,7 +492,12 @@ def export_run(
             else decision.observation.describe()
         )
         scores, scores_name = score_network(model, algo)
-        net = MaskedScores(scores, [a["global_id"] for a in actions], mask_dtype)
+        net = MaskedScores(
+            scores,
+            [a["global_id"] for a in actions],
+            mask_dtype,
+            guard=getattr(model, "rule_guard", None),
+        )
         what = f"agent {i} ({path})"
         try:
             blob = onnx_bytes(net, len(features), len(actions), scores_name)

@@ -304,6 +304,8 @@ class Trainer:
             else:
                 # Final models first: a checkpoint that says "complete" implies they exist.
                 recorder.save_final()
+                recorder._writing = "the guarded models"
+                self._guard()
                 recorder.checkpoint({"interrupted": False, **(extra or {})})
         except OSError as exc:
             error = error or (recorder._writing, exc)
@@ -320,6 +322,13 @@ class Trainer:
                 f"`gantry-sb3 train --resume {self.run_dir.root}{listen}`"
             )
         return recorder
+
+    def _guard(self) -> None:
+        """agent.rule_guard: calibrate the saved best and final models' guard."""
+        if self.cfg.agent.rule_guard:
+            from gantry_sb3.learning.guard import guard_run
+
+            guard_run(self.cfg, self.run_dir, self.guide_rule, VALIDATION_SEED)
 
     def _io_message(self, writing: str, exc: OSError) -> str:
         reason = exc.strerror or str(exc) or type(exc).__name__

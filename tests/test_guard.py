@@ -1,0 +1,208 @@
+"""The rule guard (agent.rule_guard): the guarded choice, the calibration, and guarded models
+in play, saving and export."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from gantry_sb3.config.env import EnvConfig
+from gantry_sb3.config.files import ConfigError
+from gantry_sb3.config.run import load_run_config
+from gantry_sb3.learning.guard import RuleGuard, advice_offset, advice_offsets, calibrate
+
+INF = -np.inf
+
+# Observations of 2 base features and a 3-action advice block at offset 2
+OBS = np.array(
+    [
+        [0.0, 1.0, 0.0, 1.0, 0.0],  # advises action 1
+        [1.0, 0.0, 0.0, 0.0, 1.0],  # advises action 2
+        [0.0, 0.0, 0.0, 0.0, 0.0],  # no advice
+        [1.0, 1.0, 1.0, 0.0, 0.0],  # advises action 0, which is barred
+    ],
+    dtype=np.float32,
+)
+SCORES = np.array(
+    [
+        [3.0, 2.5, 0.0],  # learned 0 leads the advised 1 by 0.5
+        [1.0, 0.0, 0.9],  # learned 0 leads the advised 2 by 0.1
+        [0.0, 5.0, 1.0],
+        [INF, 1.0, 2.0],
+    ]
+)
+GREEDY = SCORES.argmax(axis=1)
+
+
+@pytest.mark.parametrize(
+    ("threshold", "expected", "deviations"),
+    [
+        (0.0, [0, 0, 1, 2], 2),  # the learned policy
+        (0.2, [0, 2, 1, 2], 1),  # only the larger lead deviates
+        (0.5, [1, 2, 1, 2], 0),  # a lead equal to the threshold does not
+        (math.inf, [1, 2, 1, 2], 0),  # the rule wherever it advises an allowed action
+    ],
+)
+def test_the_guard_deviates_only_where_the_learned_lead_exceeds_the_threshold(
+    threshold: float, expected: list[int], deviations: int
+) -> None:
+    guard = RuleGuard(offset=2, threshold=threshold, leads=[])
+    np.testing.assert_array_equal(guard.choose(OBS, SCORES, GREEDY), expected)
+    assert guard.advised == 2  # rows 0 and 1: no advice in row 2, a barred one in row 3
+    assert guard.deviations == deviations
+    assert guard.leads == pytest.approx([0.5, 0.1])
+
+
+def test_advice_offset_names_the_rules_block() -> None:
+    names = ["a", "b", "fifo advises drive 1", "fifo advises wait", "heuristic advises wait"]
+    assert advice_offset(names, "fifo") == 2
+    assert advice_offset(names, "heuristic") == 4
+    with pytest.raises(ValueError, match=r"env\.rule_hint must name it"):
+        advice_offset(names[:2], "fifo")
+
+
+class _Model:
+    rule_guard: RuleGuard | None = None
+
+
+def test_calibration_keeps_the_best_threshold_and_a_tie_goes_to_the_rule() -> None:
+    models = [_Model(), _Model()]
+
+    def validate() -> float:
+        guards = [m.rule_guard for m in models]
+        assert all(g is not None for g in guards)
+        if guards[0].leads is not None:  # the unguarded pass records leads
+            guards[0].leads.extend([1.0, 2.0, 3.0])
+            guards[1].leads.extend([10.0])
+            return 100.0
+        t = guards[0].threshold
+        return {2.0: 104.0, 2.8: 101.0, math.inf: 99.0}[t]
+
+    choice = calibrate(models, [7, 9], "heuristic", validate)
+    assert choice.tried == {"q0": 100.0, "q0.5": 104.0, "q0.9": 101.0, "rule": 99.0}
+    assert choice.quantile == 0.5 and choice.thresholds == [2.0, 10.0]
+    assert [m.rule_guard.threshold for m in models] == [2.0, 10.0]
+    assert [m.rule_guard.offset for m in models] == [7, 9]
+    assert all(m.rule_guard.leads is None for m in models)  # a saved guard keeps no history
+
+    flat = calibrate([_Model()], [0], "fifo", lambda: 50.0)  # no lead at all: every try ties
+    assert flat.quantile == math.inf and flat.thresholds == [math.inf]
+    assert json.loads(json.dumps(flat.as_dict()))["thresholds"] == [None]
+
+
+def test_config_needs_the_guide_rules_advice() -> None:
+    agent = {"guide_rule": "auto", "rule_guard": True}
+    with pytest.raises(ConfigError, match=r"env\.rule_hint must name fifo, heuristic") as err:
+        load_run_config("exp2-restricted", overrides={"agent": agent})
+    assert "\n" not in str(err.value)
+    agent = {"guide_rule": "heuristic", "rule_guard": True}
+    cfg = load_run_config(
+        "exp2-restricted", overrides={"agent": agent, "env": {"rule_hint": ["heuristic"]}}
+    )
+    assert cfg.agent.rule_guard
+
+
+# -- guarded models ---------------------------------------------------------------------------
+
+
+def _guarded_run(tmp_path: Path, sarl: bool = False) -> tuple[Any, Any]:
+    from gantry_sb3.learning.rundir import RunDirectory
+    from gantry_sb3.learning.trainer import Trainer
+
+    cfg = load_run_config(
+        "exp2-restricted",
+        overrides={
+            "env": {"episode_minutes": 5.0, "rule_hint": ["fifo", "heuristic"]},
+            "agent": {
+                "learning_starts": 200,
+                "buffer_size": 5_000,
+                "guide_rule": "heuristic",
+                "rule_guard": True,
+            },
+            "training": {
+                "episodes": 4,
+                "validate_every": 2,
+                "validation_episodes": 1,
+                "validation_minutes": 10.0,
+                "sarl": sarl,
+            },
+        },
+    )
+    run = RunDirectory(tmp_path / "run")
+    run.create()
+    Trainer(cfg, run).run()
+    return cfg, run
+
+
+@pytest.mark.parametrize("sarl", [False, True])
+def test_training_saves_guarded_models_and_what_the_calibration_tried(
+    tmp_path: Path, sarl: bool
+) -> None:
+    from gantry_sb3.learning.evaluation import evaluate_agents, run_episodes
+    from gantry_sb3.learning.models import load_model
+    from gantry_sb3.sim import HeuristicController
+
+    cfg, run = _guarded_run(tmp_path, sarl)
+    choices = json.loads((run.root / "guard.json").read_text())
+    assert set(choices) == {"final", "best"}
+    for which, c in choices.items():
+        assert c["rule"] == "heuristic" and list(c["tried"]) == ["q0", "q0.5", "q0.9", "rule"]
+        chosen = "rule" if c["quantile"] is None else f"q{c['quantile']:g}"
+        assert c["tried"][chosen] == max(c["tried"].values())
+        models = [load_model("dqn", run.model_path(i, which)) for i in range(cfg.n_agents)]
+        offsets = advice_offsets(cfg.line, cfg.env, sarl, "heuristic")
+        assert [m.rule_guard.offset for m in models] == offsets
+        assert all(m.rule_guard.leads is None for m in models)
+        # A guard at inf plays the rule itself: the advice is always allowed (env.rule_hint)
+        for m in models:
+            m.rule_guard.threshold = math.inf
+        guarded = evaluate_agents(models, cfg.line, cfg.env, sarl, episodes=2, hours=0.5, seed=5)
+        heuristic = run_episodes(cfg.line, HeuristicController(), episodes=2, hours=0.5, seed=5)
+        assert [e.deliveries for e in guarded.episodes] == [
+            e.deliveries for e in heuristic.episodes
+        ]
+        assert all(m.rule_guard.deviations == 0 and m.rule_guard.advised > 0 for m in models)
+
+
+def test_guarded_choice_reproduces_the_advice_block_of_the_observation(tmp_path: Path) -> None:
+    """At threshold inf a guarded model takes exactly its observation's advised action."""
+    from gantry_sb3.learning.models import load_model
+    from gantry_sb3.sim.factory import make_line
+    from gantry_sb3.wrappers.decision import LoaderDecision
+
+    cfg, run = _guarded_run(tmp_path)
+    model = load_model("dqn", run.model_path(0, "final"))
+    model.rule_guard.threshold = math.inf
+    line = make_line(cfg.line, 3)
+    line.reset(3)
+    decision = LoaderDecision(line, 0, EnvConfig(rule_hint=("fifo", "heuristic")))
+    obs = decision.observe()
+    off, n = model.rule_guard.offset, decision.actions.n
+    advised = int(np.argmax(obs[off : off + n]))
+    action, _ = model.predict(obs, deterministic=True, action_masks=decision.action_mask())
+    assert int(action) == advised
+
+
+def test_guard_command_calibrates_an_unguarded_run(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from gantry_sb3.cli.app import app
+    from gantry_sb3.learning.models import load_model
+
+    _, run = _guarded_run(tmp_path)
+    model = load_model("dqn", run.model_path(0, "best"))
+    model.rule_guard = None
+    model.save(run.model_path(0, "best"))
+    (run.root / "guard.json").unlink()
+    result = CliRunner().invoke(app, ["guard", str(run.root), "--rule", "fifo"])
+    assert result.exit_code == 0, result.output
+    assert "rule guard, best:" in result.output and "rule guard, final:" in result.output
+    assert load_model("dqn", run.model_path(0, "best")).rule_guard is not None
+    assert json.loads((run.root / "guard.json").read_text())["best"]["rule"] == "fifo"
+    bad = CliRunner().invoke(app, ["guard", str(tmp_path / "nothing")])
+    assert bad.exit_code == 2 and "not a run directory" in bad.output
