@@ -206,3 +206,26 @@ def test_guard_command_calibrates_an_unguarded_run(tmp_path: Path) -> None:
     assert json.loads((run.root / "guard.json").read_text())["best"]["rule"] == "fifo"
     bad = CliRunner().invoke(app, ["guard", str(tmp_path / "nothing")])
     assert bad.exit_code == 2 and "not a run directory" in bad.output
+
+
+@pytest.mark.parametrize("threshold", [0.0, 0.05, math.inf])
+def test_the_onnx_graph_takes_the_guarded_action(tmp_path: Path, threshold: float) -> None:
+    pytest.importorskip("onnx", reason="the [onnx] extra (onnx) is not installed")
+    pytest.importorskip("onnxruntime", reason="the [onnx] extra is not installed")
+    from gantry_sb3.learning.export import export_run
+    from gantry_sb3.learning.models import load_model
+
+    cfg, run = _guarded_run(tmp_path)
+    for i in range(cfg.n_agents):
+        model = load_model("dqn", run.model_path(i, "final"))
+        model.rule_guard.threshold = threshold
+        model.save(run.model_path(i, "final"))
+    result = export_run(run.root, tmp_path / "onnx", which="final", n_states=200)
+    for agent in result.agents:
+        # verify() replays the model's own (guarded) predict against the graph
+        assert agent.verification.agreement == 1.0
+        guard = agent.rule_guard
+        assert guard is not None and guard["rule"] == "heuristic"
+        assert guard["threshold"] == (None if math.isinf(threshold) else threshold)
+        features = agent.observation_features
+        assert features[guard["advice_features_from"]].startswith("heuristic advises ")

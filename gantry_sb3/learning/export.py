@@ -33,6 +33,7 @@ import contextlib
 import hashlib
 import io
 import json
+import math
 import os
 import shutil
 import warnings
@@ -388,6 +389,8 @@ class AgentExport:
     observation_features: list[str]
     actions: list[dict[str, Any]]
     verification: Verification
+    # agent.rule_guard, in the graph: the rule's advice block and the threshold (None: inf)
+    rule_guard: dict[str, Any] | None = None
 
 
 @dataclass(frozen=True)
@@ -519,6 +522,7 @@ def export_run(
                 algo=algo,
                 observation_features=features,
                 actions=actions,
+                rule_guard=_guard_entry(getattr(model, "rule_guard", None), features),
                 verification=Verification(
                     simulated_states=len(sim_obs),
                     simulated_episodes=episodes,
@@ -533,6 +537,19 @@ def export_run(
     manifest = _manifest(run_dir, which, cfg, algo, mask_dtype, agents)
     _write_atomically(out_dir, blobs, agents, manifest, onnx)
     return ExportResult(out_dir, manifest, agents)
+
+
+def _guard_entry(guard: RuleGuard | None, features: list[str]) -> dict[str, Any] | None:
+    if guard is None:
+        return None
+    return {
+        "rule": features[guard.offset].split(" advises ")[0],
+        "advice_features_from": guard.offset,
+        "threshold": None if math.isinf(guard.threshold) else guard.threshold,
+        "meaning": "the action output is the rule's advised action (the one-hot advice "
+        "features from this index) unless the greedy action's masked score leads the advised "
+        "one's by more than the threshold (null: never)",
+    }
 
 
 def _manifest(
