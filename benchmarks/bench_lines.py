@@ -25,7 +25,9 @@ import json
 import os
 import platform
 import shlex
+import shutil
 import statistics
+import subprocess
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor, as_completed
@@ -137,6 +139,32 @@ def episodes_to_rule(run: Path) -> str:
     return "never" if first is None else str(first)
 
 
+def guarded(r: dict[str, Any], args: argparse.Namespace) -> dict[str, Any]:
+    """The run's result with its models guarded (``gantry-sb3 guard`` on a copy of the run,
+    ``<run>-guarded``) and evaluated as the run's were; cached there in ``guarded.json``."""
+    run = Path(r["run"])
+    out = run.with_name(run.name + "-guarded")
+    cache = out / "guarded.json"
+    if not cache.is_file():
+        shutil.rmtree(out, ignore_errors=True)
+        shutil.copytree(run, out, ignore=shutil.ignore_patterns("checkpoint", "tensorboard"))
+        g = subprocess.run(suite.cli("guard", str(out)), capture_output=True, text=True)
+        if g.returncode != 0:
+            return {**r, "error": f"guard failed: {g.stderr.strip()}"}
+        evals: dict[str, Any] = {"guard": json.loads((out / "guard.json").read_text())}
+        for which in ("best", "final"):
+            ev = subprocess.run(
+                suite.cli("evaluate", str(out), "--model", which, "--episodes", str(args.val_episodes), "--hours", str(args.val_hours), "--json"),
+                capture_output=True, text=True,
+            )  # fmt: skip
+            if ev.returncode != 0:
+                return {**r, "error": f"evaluate guarded {which} failed: {ev.stderr.strip()}"}
+            evals[which] = json.loads(ev.stdout)
+        cache.write_text(json.dumps(evals, indent=1))
+    evals = json.loads(cache.read_text())
+    return {**r, **evals, "run": r["run"]}
+
+
 def _mean(values: list[float]) -> float:
     return sum(values) / len(values)
 
@@ -169,7 +197,15 @@ def entry_summary(runs: list[dict[str, Any]]) -> dict[str, Any] | None:
         else float("nan"),
         "wall": _mean([r["train_wall"] for r in done]),
         "to_rule": [episodes_to_rule(Path(r["run"])) for r in done],
+        "guard": [_guard_choice(r["guard"]["best"]) for r in done if "guard" in r],
     }
+
+
+def _guard_choice(c: dict[str, Any]) -> str:
+    """What a guard calibration chose: 'rule', or the quantile and its deviation share."""
+    if c["quantile"] is None:
+        return "rule"
+    return f"q{c['quantile']:g} ({100 * max(c['deviation_share']):.0f}% off the rule)"
 
 
 def table(
@@ -178,8 +214,8 @@ def table(
     head = (
         "| line | what | seeds | learned best /h: mean (worst) | final /h: mean (worst) | FIFO /h "
         "| heuristic /h | vs best rule | seeds beating it | final ÷ best (worst seed) | bound /h "
-        "| train wall /run | validation reaches the rule at episode |\n"
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
+        "| train wall /run | validation reaches the rule at episode | guard on best (per seed) |\n"
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
     )
     rows = []
     summaries = {}
@@ -189,7 +225,7 @@ def table(
         if sm is None:
             failed = [r for r in runs if "error" in r]
             why = f"failed: {failed[0]['error']}" if failed else "not run yet"
-            rows.append(f"| {e.label} | {e.study} | 0 | {why} | | | | | | | | | |")
+            rows.append(f"| {e.label} | {e.study} | 0 | {why} | | | | | | | | | | |")
             continue
         summaries[e.label] = sm
         rows.append(
@@ -197,7 +233,7 @@ def table(
             f"| {sm['final']:.1f} ({sm['worst_final']:.1f}) | {sm['fifo']:.1f} | {sm['heuristic']:.1f} "
             f"| {sm['vs_rule']:+.1f}% | {sm['beat']} of {sm['seeds']} | {sm['final_of_best']:.3f} "
             f"| {sm['bound']:.1f} | {sm['wall']:.0f} s "
-            f"| {', '.join(sm['to_rule'])} |"
+            f"| {', '.join(sm['to_rule'])} | {', '.join(sm['guard']) or 'off'} |"
         )
     return head + "\n".join(rows) + "\n\n" + targets(entries, summaries)
 
@@ -243,6 +279,11 @@ def main() -> None:
     p.add_argument("--agent", nargs="*", default=[], help="agent overrides key=value (ablations)")
     p.add_argument("--env", nargs="*", default=[], help="env overrides key=value (ablations)")
     p.add_argument("--fresh", action="store_true")
+    p.add_argument(
+        "--guard",
+        action="store_true",
+        help="judge each run's models after `gantry-sb3 guard` (calibrated on a copy of the run)",
+    )
     p.add_argument(
         "--report", action="store_true", help="write the table of the finished runs; train none"
     )
@@ -293,7 +334,14 @@ def main() -> None:
             f"last write. Overrides: {json.dumps(overrides) if overrides else 'none (defaults)'}. "
             f"Validation: {args.val_episodes} greedy masked episodes of {args.val_hours:g} h "
             "(seeds 10000...), the same seeds for FIFO and the heuristic; 'vs best rule' is the "
-            "mean validated best over the seeds against the better of FIFO and the heuristic.\n\n"
+            "mean validated best over the seeds against the better of FIFO and the heuristic."
+            + (
+                " Guarded: every figure is of the models after `gantry-sb3 guard` (the rule "
+                "guard calibrated on 2 x the validation episodes)."
+                if args.guard
+                else ""
+            )
+            + "\n\n"
             + table(entries, results, args.seeds)
         )
         docs.write_text(text)
@@ -305,7 +353,7 @@ def main() -> None:
             if cached is not None:
                 # The run directory as seen from here (it was recorded relative to its cwd)
                 cached["run"] = str(Path(args.out) / Path(cached["run"]).name)
-                results[k, s] = cached
+                results[k, s] = guarded(cached, args) if args.guard else cached
         print(write())
         return
     text = write()
@@ -313,7 +361,10 @@ def main() -> None:
         futures = {pool.submit(suite.run_entry, entries[k], args, s): (k, s) for k, s in jobs}
         for fut in as_completed(futures):
             k, s = futures[fut]
-            r = results[k, s] = fut.result()
+            r = fut.result()
+            if args.guard and "error" not in r:
+                r = guarded(r, args)
+            results[k, s] = r
             status = r.get("error") or f"best {r['best']['throughput_per_hour']['mean']:.1f}/h"
             print(f"{entries[k].label} (seed {s}): {status}", flush=True)
             text = write()
