@@ -14,7 +14,8 @@ import pytest
 from gantry_sb3.config.env import EnvConfig
 from gantry_sb3.config.files import ConfigError
 from gantry_sb3.config.run import load_run_config
-from gantry_sb3.learning.guard import RuleGuard, advice_offset, advice_offsets, calibrate
+from gantry_sb3.learning.guard import RuleGuard
+from gantry_sb3.learning.guard_calibration import advice_offset, advice_offsets, calibrate
 
 INF = -np.inf
 

@@ -31,7 +31,7 @@ def guard_command(
     from gantry_sb3.config.files import ConfigError
     from gantry_sb3.config.run import run_config_from_file
     from gantry_sb3.learning.evaluation import better_rule
-    from gantry_sb3.learning.guard import guard_run
+    from gantry_sb3.learning.guard_calibration import guard_run
     from gantry_sb3.learning.rundir import RunDirectory
     from gantry_sb3.learning.trainer import VALIDATION_SEED
 

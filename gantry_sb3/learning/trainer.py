@@ -326,7 +326,7 @@ class Trainer:
     def _guard(self) -> None:
         """agent.rule_guard: calibrate the saved best and final models' guard."""
         if self.cfg.agent.rule_guard:
-            from gantry_sb3.learning.guard import guard_run
+            from gantry_sb3.learning.guard_calibration import guard_run
 
             guard_run(self.cfg, self.run_dir, self.guide_rule, VALIDATION_SEED)
 
