@@ -268,6 +268,13 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     p.add_argument("--seeds", type=int, default=3)
+    p.add_argument(
+        "--skip-seeds",
+        type=int,
+        default=0,
+        help="train only the seeds from this one on (another process runs the first ones; "
+        "--report renders them all)",
+    )
     p.add_argument("--val-episodes", type=int, default=50)
     p.add_argument("--val-hours", type=float, default=2.0)
     p.add_argument("--budget", type=float, default=1.0, help="fraction of the default episodes")
@@ -318,6 +325,8 @@ def main() -> None:
         if not entries:
             p.error(f"no entry named {sorted(keep)}")
     jobs = [(k, s) for s in range(args.seeds) for k in range(len(entries))]  # seed 0 of all first
+    if not args.report:
+        jobs = [(k, s) for k, s in jobs if s >= args.skip_seeds]
     docs = Path(args.docs)
     docs.parent.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()

@@ -22,7 +22,9 @@ from gantry_sb3.learning.trainer import Trainer
 
 
 def validate(run: RunDirectory, cfg, which: str, episodes: int, seed: int) -> float:
-    models = [load_model(cfg.agent.algo, run.model_path(i, which)) for i in range(len(cfg.line.loaders))]
+    models = [
+        load_model(cfg.agent.algo, run.model_path(i, which)) for i in range(len(cfg.line.loaders))
+    ]
     ev = evaluate_models(models, cfg.line, cfg.env, episodes=episodes, hours=2.0, seed=seed)
     return ev.throughput_per_hour.mean
 
@@ -38,12 +40,17 @@ def bench(mode: str, args: argparse.Namespace) -> dict[str, object]:
     done = 0
     while done < args.episodes:
         done = min(done + args.chunk, args.episodes)
-        cfg = load_run_config(args.preset, overrides={"training": {"mode": mode, "episodes": done, "seed": args.seed}})
+        cfg = load_run_config(
+            args.preset, overrides={"training": {"mode": mode, "episodes": done, "seed": args.seed}}
+        )
         rec = Trainer(cfg, run, resume=done > args.chunk).run()
         cur = validate(run, cfg, "checkpoint", args.val_episodes, 10_000)
         best = validate(run, cfg, "best", args.val_episodes, 10_000)
         history.append((done, rec.wall_seconds, cur, best))
-        print(f"{mode:11s} episode {done:5d}  wall {rec.wall_seconds:7.1f} s  validated current {cur:6.1f}/h  best {best:6.1f}/h", flush=True)
+        print(
+            f"{mode:11s} episode {done:5d}  wall {rec.wall_seconds:7.1f} s  validated current {cur:6.1f}/h  best {best:6.1f}/h",
+            flush=True,
+        )
         if reached is None and max(cur, best) >= args.target:
             reached = (done, rec.wall_seconds, max(cur, best))
     return {"mode": mode, "history": history, "reached": reached}
@@ -60,12 +67,16 @@ def main() -> None:
     p.add_argument("--modes", nargs="+", default=["threaded", "alternating"])
     p.add_argument("--out", default="runs")
     args = p.parse_args()
-    print(f"machine: {platform.processor() or platform.machine()}, python {platform.python_version()}")
+    print(
+        f"machine: {platform.processor() or platform.machine()}, python {platform.python_version()}"
+    )
     for mode in args.modes:
         r = bench(mode, args)
         if r["reached"]:
             e, w, v = r["reached"]
-            print(f"{mode}: validated {v:.1f}/h >= {args.target} after {e} episodes, {w:.0f} s wall")
+            print(
+                f"{mode}: validated {v:.1f}/h >= {args.target} after {e} episodes, {w:.0f} s wall"
+            )
         else:
             print(f"{mode}: did not reach {args.target}/h within {args.episodes} episodes")
 
