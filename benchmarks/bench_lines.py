@@ -346,7 +346,7 @@ def main() -> None:
             "mean validated best over the seeds against the better of FIFO and the heuristic."
             + (
                 " Guarded: every figure is of the models after `gantry-sb3 guard` (the rule "
-                "guard calibrated on 2 x the validation episodes)."
+                "guard calibrated on 4 x the validation episodes)."
                 if args.guard
                 else ""
             )

@@ -74,15 +74,15 @@ class _Model:
 def test_calibration_keeps_the_best_threshold_and_a_tie_goes_to_the_rule() -> None:
     models = [_Model(), _Model()]
 
-    def validate() -> float:
+    def validate() -> list[float]:
         guards = [m.rule_guard for m in models]
         assert all(g is not None for g in guards)
         if guards[0].leads is not None:  # the unguarded pass records leads
             guards[0].leads.extend([1.0, 2.0, 3.0])
             guards[1].leads.extend([10.0])
-            return 100.0
+            return [100.0, 100.0]
         t = guards[0].threshold
-        return {2.0: 104.0, 2.8: 101.0, math.inf: 99.0}[t]
+        return {2.0: [104.0, 104.0], 2.8: [101.0, 101.0], math.inf: [99.0, 99.0]}[t]
 
     choice = calibrate(models, [7, 9], "heuristic", validate)
     assert choice.tried == {"q0": 100.0, "q0.5": 104.0, "q0.9": 101.0, "rule": 99.0}
@@ -91,9 +91,29 @@ def test_calibration_keeps_the_best_threshold_and_a_tie_goes_to_the_rule() -> No
     assert [m.rule_guard.offset for m in models] == [7, 9]
     assert all(m.rule_guard.leads is None for m in models)  # a saved guard keeps no history
 
-    flat = calibrate([_Model()], [0], "fifo", lambda: 50.0)  # no lead at all: every try ties
+    flat = calibrate([_Model()], [0], "fifo", lambda: [50.0])  # no lead at all: every try ties
     assert flat.quantile == math.inf and flat.thresholds == [math.inf]
     assert json.loads(json.dumps(flat.as_dict()))["thresholds"] == [None]
+
+
+def test_a_gain_within_the_episodes_noise_keeps_the_rule() -> None:
+    model = _Model()
+    rule = [50.0, 60.0, 40.0, 55.0]
+
+    def validate(gains: list[float]) -> list[float]:
+        guard = model.rule_guard
+        if guard.leads is not None:
+            guard.leads.extend([0.5, 1.0])
+        if math.isinf(guard.threshold):
+            return rule
+        return [r + g for r, g in zip(rule, gains, strict=True)]
+
+    # +1.0 on average, but −4 to +6 episode by episode: the standard error (2.1) exceeds it
+    noisy = calibrate([model], [0], "fifo", lambda: validate([6.0, -4.0, 5.0, -3.0]))
+    assert noisy.tried["q0"] > noisy.tried["rule"] and noisy.quantile == math.inf
+    # +1.0 on every episode: a real gain
+    steady = calibrate([model], [0], "fifo", lambda: validate([1.0, 1.0, 1.0, 1.0]))
+    assert steady.quantile == 0.9  # all three deviating candidates tie: the nearest the rule
 
 
 def test_config_needs_the_guide_rules_advice() -> None:

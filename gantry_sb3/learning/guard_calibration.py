@@ -71,25 +71,30 @@ def calibrate(
     models: Sequence[Any],
     offsets: Sequence[int],
     rule: str,
-    validate: Callable[[], float],
+    validate: Callable[[], Sequence[float]],
     quantiles: Sequence[float] = GUARD_QUANTILES,
 ) -> GuardChoice:
     """Set each model's ``rule_guard`` to the threshold that validates best.
 
+    A threshold that deviates from the rule is taken only where it beats the rule on the same
+    episodes by more than one standard error of the paired differences (a gain the
+    episodes' noise could explain keeps the rule); among those, the highest mean wins.
+
     :param offsets: per model, the index of ``rule``'s advice block in its observation
-    :param validate: plays the models (greedy) on the calibration episodes; mean throughput
+    :param validate: plays the models (greedy) on the calibration episodes (the same ones at
+        every call); the throughput of each episode
     """
     guards = [RuleGuard(offset, 0.0, leads=[]) for offset in offsets]
     for model, guard in zip(models, guards, strict=True):
         model.rule_guard = guard
-    tried: dict[str, float] = {}
+    played: dict[str, np.ndarray] = {}
     shares: dict[str, list[float]] = {}
     levels: dict[str, tuple[float, list[float]]] = {}
 
     def play(name: str, quantile: float, thresholds: list[float]) -> None:
         for guard, t in zip(guards, thresholds, strict=True):
             guard.threshold, guard.advised, guard.deviations = t, 0, 0
-        tried[name] = float(validate())
+        played[name] = np.asarray(validate(), dtype=float)
         shares[name] = [g.deviations / g.advised if g.advised else 0.0 for g in guards]
         levels[name] = (quantile, thresholds)
 
@@ -100,19 +105,35 @@ def calibrate(
     for q in sorted(set(quantiles) - {0.0}):
         play(f"q{q:g}", q, [float(np.quantile(x, q)) if x.size else 0.0 for x in leads])
     play("rule", math.inf, [math.inf] * len(guards))
-    # The best score; on a tie the candidate nearer the rule (tried last)
-    name = max(reversed(list(tried)), key=lambda k: tried[k])
+    name = _choose(played)
     quantile, thresholds = levels[name]
     for guard, t in zip(guards, thresholds, strict=True):
         guard.threshold, guard.advised, guard.deviations = t, 0, 0
+    tried = {k: float(v.mean()) for k, v in played.items()}
     return GuardChoice(rule, quantile, thresholds, tried, shares[name])
+
+
+def _choose(played: dict[str, np.ndarray]) -> str:
+    """The candidate of the highest mean among those that beat ``rule`` by more than one
+    standard error of the paired differences; ``rule`` if none does. A tie goes to the
+    candidate tried later (nearer the rule)."""
+    rule = played["rule"]
+    beats = []
+    for name, scores in played.items():
+        if name == "rule":
+            continue
+        diff = scores - rule
+        se = diff.std(ddof=1) / math.sqrt(diff.size) if diff.size > 1 else 0.0
+        if diff.mean() > se:
+            beats.append(name)
+    return max(reversed(beats), key=lambda k: played[k].mean()) if beats else "rule"
 
 
 def guard_run(cfg: Any, run_dir: Any, rule: str, seed: int) -> dict[str, GuardChoice]:
     """Calibrate the guard of a run's saved final and best models and save them again; what
     was tried goes to the run's ``guard.json``.
 
-    The calibration plays ``2 × training.validation_episodes`` episodes of the validation's
+    The calibration plays ``4 × training.validation_episodes`` episodes of the validation's
     length from ``seed`` (the validation's own seeds and as many more).
 
     :param cfg: the run's :class:`~gantry_sb3.config.run.RunConfig`
@@ -132,16 +153,17 @@ def guard_run(cfg: Any, run_dir: Any, rule: str, seed: int) -> dict[str, GuardCh
             continue
         models = [load_model(cfg.agent.algo, p) for p in paths]
 
-        def validate(models: list[Any] = models) -> float:
-            return evaluate_agents(
+        def validate(models: list[Any] = models) -> list[float]:
+            result = evaluate_agents(
                 models,
                 cfg.line,
                 cfg.env,
                 t.sarl,
-                episodes=2 * t.validation_episodes,
+                episodes=4 * t.validation_episodes,
                 hours=t.validation_minutes / 60.0,
                 seed=seed,
-            ).throughput_per_hour.mean
+            )
+            return [e.throughput_per_hour for e in result.episodes]
 
         choices[which] = calibrate(models, offsets, rule, validate)
         save_models_atomic(list(zip(models, paths, strict=True)))
