@@ -219,6 +219,41 @@ def test_budget_scales_episodes_and_epsilon_decay() -> None:
     )
 
 
+def test_budget_scales_the_rule_schedules() -> None:
+    """Below budget 1 the rule's exploration share and the margin loss reach the same point of
+    their schedule at the same fraction of the run; unused schedules stay as they are."""
+    from gantry_sb3.config.train_options import scale_budget
+
+    base = load_run_config("exp2-restricted")
+    guided = base.model_copy(
+        update={
+            "agent": base.agent.model_copy(
+                update={
+                    "rule_share": 0.5,
+                    "rule_share_decay": 0.99,
+                    "margin_loss_weight": 1.0,
+                    "margin_loss_final": 0.0,
+                    "margin_anneal_episodes": 300,
+                }
+            )
+        }
+    )
+    scaled, note = scale_budget(guided, 0.25, 1200)
+    assert scaled.training.episodes == 300
+    assert scaled.agent.rule_share_decay == pytest.approx(0.99**4)
+    assert scaled.agent.margin_anneal_episodes == 75
+    assert "rule share decay 0.99 -> 0.96060" in note and "margin anneal 300 -> 75" in note
+    # Unused schedules (the study's agent) are left alone; a budget above 1 changes no schedule.
+    plain, note = scale_budget(base, 0.25, 1200)
+    assert (plain.agent.rule_share_decay, plain.agent.margin_anneal_episodes) == (
+        base.agent.rule_share_decay,
+        base.agent.margin_anneal_episodes,
+    )
+    assert "rule share" not in note and "margin" not in note
+    longer, _ = scale_budget(guided, 2.0, 1200)
+    assert longer.agent == guided.agent and longer.training.episodes == 2400
+
+
 def _refusal(plan: Callable[[], object]) -> str:
     from gantry_sb3.config.files import ConfigError
 

@@ -69,17 +69,36 @@ class TrainingPlan:
 
 
 def scale_budget(cfg: RunConfig, budget: float, episodes: int) -> tuple[RunConfig, str]:
-    """Scale the episode count, and the ε decay with it (ε reaches its floor at the same point).
+    """Scale the episode count, and the per-episode schedules with it below budget 1: the ε
+    decay, the rule's exploration share decay and the margin loss's anneal reach the same point
+    of their schedule at the same fraction of the run.
 
     Returns the scaled config and a sentence saying what changed.
     """
     n = max(1, round(episodes * budget))
     agent = cfg.agent
-    note = ""
+    if budget >= 1:
+        return cfg.model_copy(
+            update={"training": cfg.training.model_copy(update={"episodes": n})}
+        ), f"budget {budget:g}: {n} episodes instead of {episodes}"
+    update: dict[str, Any] = {}
+    notes = []
     if agent.epsilon_decay is not None:
-        decay = agent.epsilon_decay ** (1.0 / budget) if budget < 1 else agent.epsilon_decay
-        agent = agent.model_copy(update={"epsilon_decay": min(decay, MAX_EPSILON_DECAY)})
-        note = f", ε decay {cfg.agent.epsilon_decay:g} -> {agent.epsilon_decay:.5f}"
+        update["epsilon_decay"] = min(agent.epsilon_decay ** (1.0 / budget), MAX_EPSILON_DECAY)
+        notes.append(f"ε decay {agent.epsilon_decay:g} -> {update['epsilon_decay']:.5f}")
+    if agent.rule_share > 0 and agent.rule_share_decay < 1:
+        update["rule_share_decay"] = agent.rule_share_decay ** (1.0 / budget)
+        notes.append(
+            f"rule share decay {agent.rule_share_decay:g} -> {update['rule_share_decay']:.5f}"
+        )
+    if agent.margin_loss_weight > 0 and agent.margin_loss_final != agent.margin_loss_weight:
+        update["margin_anneal_episodes"] = max(1, round(agent.margin_anneal_episodes * budget))
+        notes.append(
+            f"margin anneal {agent.margin_anneal_episodes} -> "
+            f"{update['margin_anneal_episodes']} episodes"
+        )
+    agent = agent.model_copy(update=update)
+    note = "".join(f", {x}" for x in notes)
     scaled = cfg.model_copy(
         update={"agent": agent, "training": cfg.training.model_copy(update={"episodes": n})}
     )
