@@ -12,6 +12,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 
@@ -44,6 +45,28 @@ def train(cfg: RunConfig, root: Path) -> RunDirectory:
 def metric_rows(run: RunDirectory) -> list[dict[str, str]]:
     with run.metrics_path.open() as f:
         return [{k: v for k, v in r.items() if k != "wall_seconds"} for r in csv.DictReader(f)]
+
+
+@pytest.mark.parametrize("mode", ["threaded", "alternating"])
+def test_replay_holds_every_step_and_turns_go_on_from_the_last_state(
+    tmp_path: Path, mode: str
+) -> None:
+    """Each agent's buffer holds every step it took, the episode-ending ones included, and in
+    one unbroken chain: a transition starts where the previous one ended, also across the
+    alternating mode's turns (one episode each here)."""
+    from stable_baselines3.common.save_util import load_from_pkl
+
+    run = train(tiny(mode, alternate_episodes=1, save_replay=True), tmp_path / "run")
+    for i in (0, 1):
+        buffer = load_from_pkl(run.replay_path(i))
+        n = buffer.pos
+        dones = buffer.dones[:n, 0].astype(bool)
+        # 4 episodes: threaded, every agent plays all; alternating, each plays its 2 turns
+        assert int(dones.sum()) == (4 if mode == "threaded" else 2)
+        assert dones[-1]
+        obs, following = buffer.observations[:n, 0], buffer.next_observations[:n, 0]
+        within = ~dones[:-1]
+        assert np.array_equal(obs[1:][within], following[:-1][within])
 
 
 @pytest.mark.parametrize("mode", ["threaded", "alternating"])

@@ -321,7 +321,7 @@ class AgentEpisodeCallback(BaseCallback):
                 self._counts[:] = 0
                 self._reward = 0.0
                 self._losses.clear()
-                return not (self.recorder.stop_requested or self.should_stop())
+                return self._go_on()
             total = max(int(self._counts.sum()), 1)
             for name, c in zip(self.action_names, self._counts, strict=True):
                 self.logger.record(f"actions/{name}", float(c) / total)
@@ -332,4 +332,35 @@ class AgentEpisodeCallback(BaseCallback):
             self._counts[:] = 0
             self._reward = 0.0
             self._losses.clear()
-        return not (self.recorder.stop_requested or self.should_stop())
+        return self._go_on()
+
+    def _go_on(self) -> bool:
+        """False stops ``learn``. SB3 stops before it has finished the step it just took, so the
+        step is finished here as SB3 would have (stored, counted, the model's ``_on_step``): a
+        later ``learn`` (the alternating mode's next turn) goes on from the step's new
+        observation, not from a stale one, and nothing played is lost."""
+        if not (self.recorder.stop_requested or self.should_stop()):
+            return True
+        loc = self.locals
+        if "new_obs" not in loc:
+            return False
+        model = self.model
+        dones = loc["dones"]
+        if bool(dones[0]) and loc["infos"][0].get("episode_stats") is None:
+            return False  # cut short by the stop itself (the line closed): not a step it played
+        if "replay_buffer" in loc:  # off-policy: as in OffPolicyAlgorithm.collect_rollouts
+            model._update_info_buffer(loc["infos"], dones)
+            model._store_transition(
+                loc["replay_buffer"],
+                loc["buffer_actions"],
+                loc["new_obs"],
+                loc["rewards"],
+                dones,
+                loc["infos"],
+            )
+            model._on_step()
+            model._episode_num += int(np.sum(dones))
+        else:  # on-policy: the unfinished rollout is dropped; go on from the new observation
+            model._last_obs = loc["new_obs"]
+            model._last_episode_starts = dones
+        return False
