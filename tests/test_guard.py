@@ -111,6 +111,9 @@ def test_a_gain_within_the_episodes_noise_keeps_the_rule() -> None:
     # +1.0 on average, but −4 to +6 episode by episode: the standard error (2.1) exceeds it
     noisy = calibrate([model], [0], "fifo", lambda: validate([6.0, -4.0, 5.0, -3.0]))
     assert noisy.tried["q0"] > noisy.tried["rule"] and noisy.quantile == math.inf
+    # +1.0 on average, from -0.5 to +2.5: more than one standard error (0.74), not two
+    marginal = calibrate([model], [0], "fifo", lambda: validate([2.5, -0.5, 2.0, 0.0]))
+    assert marginal.tried["q0"] == marginal.tried["rule"] + 1.0 and marginal.quantile == math.inf
     # +1.0 on every episode: a real gain
     steady = calibrate([model], [0], "fifo", lambda: validate([1.0, 1.0, 1.0, 1.0]))
     assert steady.quantile == 0.9  # all three deviating candidates tie: the nearest the rule
@@ -150,6 +153,7 @@ def _guarded_run(tmp_path: Path, sarl: bool = False) -> tuple[Any, Any]:
                 "validate_every": 2,
                 "validation_episodes": 1,
                 "validation_minutes": 10.0,
+                "guard_minutes": 10.0,
                 "sarl": sarl,
             },
         },
@@ -174,7 +178,8 @@ def test_training_saves_guarded_models_and_what_the_calibration_tried(
     for which, c in choices.items():
         assert c["rule"] == "heuristic" and list(c["tried"]) == ["q0", "q0.5", "q0.9", "rule"]
         chosen = "rule" if c["quantile"] is None else f"q{c['quantile']:g}"
-        assert c["tried"][chosen] == max(c["tried"].values())
+        # The rule, or a threshold that beat it (by two standard errors)
+        assert chosen == "rule" or c["tried"][chosen] > c["tried"]["rule"]
         models = [load_model("dqn", run.model_path(i, which)) for i in range(cfg.n_agents)]
         offsets = advice_offsets(cfg.line, cfg.env, sarl, "heuristic")
         assert [m.rule_guard.offset for m in models] == offsets
@@ -250,3 +255,34 @@ def test_the_onnx_graph_takes_the_guarded_action(tmp_path: Path, threshold: floa
         assert guard["threshold"] == (None if math.isinf(threshold) else threshold)
         features = agent.observation_features
         assert features[guard["advice_features_from"]].startswith("heuristic advises ")
+
+
+def test_auto_takes_the_better_rule_on_the_calibration_episodes_and_a_best_that_is_final_plays_once(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import shutil
+
+    from gantry_sb3.learning import guard_calibration
+    from gantry_sb3.learning.evaluation import better_rule
+    from gantry_sb3.learning.models import load_model
+    from gantry_sb3.learning.trainer import VALIDATION_SEED
+
+    cfg, run = _guarded_run(tmp_path)
+    for i in range(cfg.n_agents):
+        shutil.copyfile(run.model_path(i, "final"), run.model_path(i, "best"))
+    calls = []
+    real = guard_calibration.calibrate
+    monkeypatch.setattr(
+        guard_calibration, "calibrate", lambda *a, **k: calls.append(a[2]) or real(*a, **k)
+    )
+    choices = guard_calibration.guard_run(cfg, run, "auto", VALIDATION_SEED)
+    t = cfg.training
+    expected = better_rule(
+        cfg.line, 4 * t.validation_episodes, t.guard_minutes / 60, VALIDATION_SEED
+    )
+    assert calls == [expected]  # calibrated once, for the final models
+    assert choices["best"] == choices["final"] and choices["final"].rule == expected
+    for i in range(cfg.n_agents):
+        best = load_model("dqn", run.model_path(i, "best")).rule_guard
+        final = load_model("dqn", run.model_path(i, "final")).rule_guard
+        assert (best.offset, best.threshold) == (final.offset, final.threshold)

@@ -30,7 +30,6 @@ def guard_command(
     from gantry_sb3.cli.train import guard_summary
     from gantry_sb3.config.files import ConfigError
     from gantry_sb3.config.run import run_config_from_file
-    from gantry_sb3.learning.evaluation import better_rule
     from gantry_sb3.learning.guard_calibration import guard_run
     from gantry_sb3.learning.rundir import RunDirectory
     from gantry_sb3.learning.trainer import VALIDATION_SEED
@@ -45,11 +44,6 @@ def guard_command(
         name = rule.value if rule is not GuardRule.run else cfg.agent.guide_rule
         if name == "none":
             fail(f"{run_dir} was trained without a guide_rule: give --rule fifo or heuristic")
-        if name == "auto":
-            t = cfg.training
-            name = better_rule(
-                cfg.line, t.validation_episodes, t.validation_minutes / 60.0, VALIDATION_SEED
-            )
         choices = guard_run(cfg, run, name, VALIDATION_SEED)
     except (ConfigError, ValueError) as exc:
         fail(str(exc))

@@ -178,6 +178,12 @@ class TrainingConfig(_Strict):
     validation_minutes: PositiveFloat = Field(
         default=60.0, description="simulated minutes of each validation episode"
     )
+    guard_minutes: PositiveFloat = Field(
+        default=120.0,
+        description="simulated minutes of each of the rule guard's calibration episodes "
+        "(4 × validation_episodes of them; agent.rule_guard): as long as evaluate's, since a "
+        "stall that builds up over hours does not show in short episodes",
+    )
     best_window: PositiveInt = 10
     best_tie_break_actions: bool = Field(
         default=False, description="among equal best moving averages, prefer fewer actions"

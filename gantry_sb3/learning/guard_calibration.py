@@ -3,7 +3,9 @@ validation episodes.
 
 :func:`calibrate` plays the models' validation episodes unguarded, records each model's leads
 where it deviates from the rule, and tries thresholds at quantiles of those leads and inf (the
-rule); the best mean throughput wins, a tie going to the threshold nearer the rule.
+rule). A threshold that deviates must beat the rule by more than two standard errors of the
+paired episode differences; among those the best mean throughput wins, a tie going to the
+threshold nearer the rule.
 :func:`guard_run` does so for a run's saved best and final models.
 """
 
@@ -21,6 +23,10 @@ from gantry_sb3.learning.guard import RuleGuard
 
 # Quantiles of the unguarded leads tried as thresholds (0: the learned policy; inf is tried too)
 GUARD_QUANTILES: tuple[float, ...] = (0.0, 0.5, 0.9)
+# A deviating threshold's mean gain over the rule must exceed this many standard errors of the
+# paired differences. One was not enough: a model ahead by 0.4/h on 12 one-hour episodes
+# stalled on 2-hour ones and lost 9% to the rule (docs/results-lines.md, 2026-12-20).
+STANDARD_ERRORS = 2.0
 
 
 def advice_offset(feature_names: Sequence[str], rule: str) -> int:
@@ -77,8 +83,8 @@ def calibrate(
     """Set each model's ``rule_guard`` to the threshold that validates best.
 
     A threshold that deviates from the rule is taken only where it beats the rule on the same
-    episodes by more than one standard error of the paired differences (a gain the
-    episodes' noise could explain keeps the rule); among those, the highest mean wins.
+    episodes by more than ``STANDARD_ERRORS`` standard errors of the paired differences (a gain
+    the episodes' noise could explain keeps the rule); among those, the highest mean wins.
 
     :param offsets: per model, the index of ``rule``'s advice block in its observation
     :param validate: plays the models (greedy) on the calibration episodes (the same ones at
@@ -114,9 +120,9 @@ def calibrate(
 
 
 def _choose(played: dict[str, np.ndarray]) -> str:
-    """The candidate of the highest mean among those that beat ``rule`` by more than one
-    standard error of the paired differences; ``rule`` if none does. A tie goes to the
-    candidate tried later (nearer the rule)."""
+    """The candidate of the highest mean among those that beat ``rule`` by more than
+    ``STANDARD_ERRORS`` standard errors of the paired differences; ``rule`` if none does. A tie
+    goes to the candidate tried later (nearer the rule)."""
     rule = played["rule"]
     beats = []
     for name, scores in played.items():
@@ -124,7 +130,7 @@ def _choose(played: dict[str, np.ndarray]) -> str:
             continue
         diff = scores - rule
         se = diff.std(ddof=1) / math.sqrt(diff.size) if diff.size > 1 else 0.0
-        if diff.mean() > se:
+        if diff.mean() > STANDARD_ERRORS * se:
             beats.append(name)
     return max(reversed(beats), key=lambda k: played[k].mean()) if beats else "rule"
 
@@ -133,40 +139,65 @@ def guard_run(cfg: Any, run_dir: Any, rule: str, seed: int) -> dict[str, GuardCh
     """Calibrate the guard of a run's saved final and best models and save them again; what
     was tried goes to the run's ``guard.json``.
 
-    The calibration plays ``4 × training.validation_episodes`` episodes of the validation's
-    length from ``seed`` (the validation's own seeds and as many more).
+    The calibration plays ``4 × training.validation_episodes`` episodes of
+    ``training.guard_minutes`` from ``seed``. A best model that is the final one (the same
+    files) takes the final model's guard without playing again.
 
     :param cfg: the run's :class:`~gantry_sb3.config.run.RunConfig`
     :param run_dir: its :class:`~gantry_sb3.learning.rundir.RunDirectory`
-    :param rule: the guide rule (resolved: ``fifo`` or ``heuristic``)
+    :param rule: the guide rule, ``fifo`` or ``heuristic``; ``auto``, the one of higher
+        throughput on the calibration episodes (both must be in ``env.rule_hint``)
     """
-    from gantry_sb3.learning.evaluation import evaluate_agents
+    import copy
+    import filecmp
+
+    from gantry_sb3.learning.evaluation import better_rule, evaluate_agents
     from gantry_sb3.learning.models import load_model
     from gantry_sb3.learning.rundir import atomic_write_text, save_models_atomic
 
     t = cfg.training
+    episodes, hours = 4 * t.validation_episodes, t.guard_minutes / 60.0
+    if rule == "auto":  # judged as the guard is: the rule of the training may differ
+        hinted = list(cfg.env.rule_hint)
+        if len(hinted) > 1:
+            rule = better_rule(cfg.line, episodes, hours, seed)
+        else:  # one hinted rule; none: the advice check below says env.rule_hint must name it
+            rule = hinted[0] if hinted else "fifo"
     offsets = advice_offsets(cfg.line, cfg.env, t.sarl, rule)
     choices: dict[str, GuardChoice] = {}
+    paths = {
+        which: [run_dir.model_path(i, which) for i in range(cfg.n_agents)]
+        for which in ("final", "best")
+    }
+    same = all(p.is_file() for ps in paths.values() for p in ps) and all(
+        filecmp.cmp(f, b, shallow=False) for f, b in zip(paths["final"], paths["best"], strict=True)
+    )
+    guards: list[Any] = []
     for which in ("final", "best"):
-        paths = [run_dir.model_path(i, which) for i in range(cfg.n_agents)]
-        if not all(p.is_file() for p in paths):
+        if not all(p.is_file() for p in paths[which]):
             continue
-        models = [load_model(cfg.agent.algo, p) for p in paths]
+        models = [load_model(cfg.agent.algo, p) for p in paths[which]]
+        if which == "best" and same:
+            for model, guard in zip(models, guards, strict=True):
+                model.rule_guard = copy.deepcopy(guard)
+            choices[which] = choices["final"]
+        else:
 
-        def validate(models: list[Any] = models) -> list[float]:
-            result = evaluate_agents(
-                models,
-                cfg.line,
-                cfg.env,
-                t.sarl,
-                episodes=4 * t.validation_episodes,
-                hours=t.validation_minutes / 60.0,
-                seed=seed,
-            )
-            return [e.throughput_per_hour for e in result.episodes]
+            def validate(models: list[Any] = models) -> list[float]:
+                result = evaluate_agents(
+                    models,
+                    cfg.line,
+                    cfg.env,
+                    t.sarl,
+                    episodes=episodes,
+                    hours=hours,
+                    seed=seed,
+                )
+                return [e.throughput_per_hour for e in result.episodes]
 
-        choices[which] = calibrate(models, offsets, rule, validate)
-        save_models_atomic(list(zip(models, paths, strict=True)))
+            choices[which] = calibrate(models, offsets, rule, validate)
+            guards = [m.rule_guard for m in models]
+        save_models_atomic(list(zip(models, paths[which], strict=True)))
     text = json.dumps({k: c.as_dict() for k, c in choices.items()}, indent=2) + "\n"
     atomic_write_text(run_dir.root / "guard.json", text)
     return choices
@@ -174,6 +205,7 @@ def guard_run(cfg: Any, run_dir: Any, rule: str, seed: int) -> dict[str, GuardCh
 
 __all__ = [
     "GUARD_QUANTILES",
+    "STANDARD_ERRORS",
     "GuardChoice",
     "advice_offset",
     "advice_offsets",

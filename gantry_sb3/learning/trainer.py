@@ -328,7 +328,8 @@ class Trainer:
         if self.cfg.agent.rule_guard:
             from gantry_sb3.learning.guard_calibration import guard_run
 
-            guard_run(self.cfg, self.run_dir, self.guide_rule, VALIDATION_SEED)
+            auto = self.cfg.agent.guide_rule == "auto"
+            guard_run(self.cfg, self.run_dir, "auto" if auto else self.guide_rule, VALIDATION_SEED)
 
     def _io_message(self, writing: str, exc: OSError) -> str:
         reason = exc.strerror or str(exc) or type(exc).__name__
