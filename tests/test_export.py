@@ -92,6 +92,7 @@ def test_onnx_models_decide_as_the_torch_models(
     manifest = json.loads((out / "export.json").read_text())
     assert manifest["format"] == "gantry-sb3 onnx export"
     assert manifest["algo"] == ("dqn" if algo in ("anticipating", "rule-hints") else algo)
+    assert manifest["observation_kind"] == ("anticipating" if algo == "anticipating" else "local")
     assert sorted(p.name for p in out.iterdir()) == ["agent_0.onnx", "agent_1.onnx", "export.json"]
     scores = "logits" if algo == "maskable-ppo" else "q_values"
     assert [o["name"] for o in manifest["outputs"]] == [
@@ -153,6 +154,7 @@ def test_single_agent_run_exports_one_model(runs: dict[str, Path], tmp_path: Pat
     assert code == 0, err
     manifest = json.loads(stdout)
     assert manifest["single_agent"] and len(manifest["agents"]) == 1
+    assert manifest["observation_kind"] == "global"  # the config's 'local' is not what it sees
     agent = manifest["agents"][0]
     assert agent["observation_features"][-2:] == ["request=L1", "request=L2"]
     assert [a["global_id"] for a in agent["actions"]] == list(range(11))

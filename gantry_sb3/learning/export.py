@@ -579,7 +579,12 @@ def _manifest(
         "opset": OPSET,
         "stations": cfg.line.station_names,
         "line": cfg.line.model_dump(mode="json"),
-        "observation_kind": cfg.env.observation,
+        # The single agent always sees the whole line (with its times when anticipating)
+        "observation_kind": (
+            ("global, anticipating" if cfg.env.observation == "anticipating" else "global")
+            if cfg.training.sarl
+            else cfg.env.observation
+        ),
         "observation_legend": OBSERVATION_LEGEND,
         "inputs": [
             {
