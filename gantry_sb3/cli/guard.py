@@ -26,7 +26,8 @@ def guard_command(
     ] = GuardRule.run,
 ) -> None:
     """Guard a run's best and final models by a rule: they follow its advice unless their Q-values
-    lead it by more than a threshold chosen on the validation episodes (models saved in place)."""
+    lead it by more than a threshold chosen on calibration episodes of training.guard_minutes
+    (models saved in place)."""
     from gantry_sb3.cli.train import guard_summary
     from gantry_sb3.config.files import ConfigError
     from gantry_sb3.config.run import run_config_from_file

@@ -1,8 +1,8 @@
 """Choosing a rule guard's threshold (:class:`~gantry_sb3.learning.guard.RuleGuard`) on
-validation episodes.
+calibration episodes (seeded like the validation, ``training.guard_minutes`` long).
 
-:func:`calibrate` plays the models' validation episodes unguarded, records each model's leads
-where it deviates from the rule, and tries thresholds at quantiles of those leads and inf (the
+:func:`calibrate` plays the models on the calibration episodes unguarded, records each model's
+leads where it deviates from the rule, and tries thresholds at quantiles of those leads and inf (the
 rule). A threshold that deviates must beat the rule by more than two standard errors of the
 paired episode differences; among those the best mean throughput wins, a tie going to the
 threshold nearer the rule.
