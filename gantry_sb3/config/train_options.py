@@ -77,26 +77,21 @@ def scale_budget(cfg: RunConfig, budget: float, episodes: int) -> tuple[RunConfi
     """
     n = max(1, round(episodes * budget))
     agent = cfg.agent
-    if budget >= 1:
-        return cfg.model_copy(
-            update={"training": cfg.training.model_copy(update={"episodes": n})}
-        ), f"budget {budget:g}: {n} episodes instead of {episodes}"
     update: dict[str, Any] = {}
     notes = []
-    if agent.epsilon_decay is not None:
-        update["epsilon_decay"] = min(agent.epsilon_decay ** (1.0 / budget), MAX_EPSILON_DECAY)
-        notes.append(f"ε decay {agent.epsilon_decay:g} -> {update['epsilon_decay']:.5f}")
-    if agent.rule_share > 0 and agent.rule_share_decay < 1:
-        update["rule_share_decay"] = agent.rule_share_decay ** (1.0 / budget)
-        notes.append(
-            f"rule share decay {agent.rule_share_decay:g} -> {update['rule_share_decay']:.5f}"
-        )
-    if agent.margin_loss_weight > 0 and agent.margin_loss_final != agent.margin_loss_weight:
-        update["margin_anneal_episodes"] = max(1, round(agent.margin_anneal_episodes * budget))
-        notes.append(
-            f"margin anneal {agent.margin_anneal_episodes} -> "
-            f"{update['margin_anneal_episodes']} episodes"
-        )
+    if budget < 1:  # a longer run keeps the schedules: they end early and stay there
+        if agent.epsilon_decay is not None:
+            decay = min(agent.epsilon_decay ** (1.0 / budget), MAX_EPSILON_DECAY)
+            update["epsilon_decay"] = decay
+            notes.append(f"ε decay {agent.epsilon_decay:g} -> {decay:.5f}")
+        if agent.rule_share > 0 and agent.rule_share_decay < 1:
+            decay = agent.rule_share_decay ** (1.0 / budget)
+            update["rule_share_decay"] = decay
+            notes.append(f"rule share decay {agent.rule_share_decay:g} -> {decay:.5f}")
+        if agent.margin_loss_weight > 0 and agent.margin_loss_final != agent.margin_loss_weight:
+            anneal = max(1, round(agent.margin_anneal_episodes * budget))
+            update["margin_anneal_episodes"] = anneal
+            notes.append(f"margin anneal {agent.margin_anneal_episodes} -> {anneal} episodes")
     agent = agent.model_copy(update=update)
     note = "".join(f", {x}" for x in notes)
     scaled = cfg.model_copy(
