@@ -14,6 +14,7 @@ import pytest
 from gantry_sb3.config.env import EnvConfig
 from gantry_sb3.config.files import ConfigError
 from gantry_sb3.config.run import load_run_config
+from gantry_sb3.learning.forked import can_fork
 from gantry_sb3.learning.guard import RuleGuard
 from gantry_sb3.learning.guard_calibration import advice_offset, advice_offsets, calibrate
 
@@ -260,8 +261,6 @@ def test_the_onnx_graph_takes_the_guarded_action(tmp_path: Path, threshold: floa
 def test_auto_takes_the_better_rule_on_the_calibration_episodes_and_a_best_that_is_final_plays_once(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    import shutil
-
     from gantry_sb3.learning import guard_calibration
     from gantry_sb3.learning.evaluation import better_rule
     from gantry_sb3.learning.models import load_model
@@ -269,7 +268,12 @@ def test_auto_takes_the_better_rule_on_the_calibration_episodes_and_a_best_that_
 
     cfg, run = _guarded_run(tmp_path)
     for i in range(cfg.n_agents):
-        shutil.copyfile(run.model_path(i, "final"), run.model_path(i, "best"))
+        # Best is the final model saved apart, as at a last validation that was the best: the
+        # same parameters in a file of other bytes (a counter the policy does not read)
+        model = load_model("dqn", run.model_path(i, "final"))
+        model._n_calls += 1
+        model.save(run.model_path(i, "best"))
+        assert run.model_path(i, "best").read_bytes() != run.model_path(i, "final").read_bytes()
     calls = []
     real = guard_calibration.calibrate
     monkeypatch.setattr(
@@ -286,3 +290,50 @@ def test_auto_takes_the_better_rule_on_the_calibration_episodes_and_a_best_that_
         best = load_model("dqn", run.model_path(i, "best")).rule_guard
         final = load_model("dqn", run.model_path(i, "final")).rule_guard
         assert (best.offset, best.threshold) == (final.offset, final.threshold)
+
+
+def test_a_best_model_other_than_the_final_one_is_calibrated_on_its_own(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import torch as th
+
+    from gantry_sb3.learning import guard_calibration
+    from gantry_sb3.learning.models import load_model
+    from gantry_sb3.learning.trainer import VALIDATION_SEED
+
+    cfg, run = _guarded_run(tmp_path)
+    for i in range(cfg.n_agents):
+        model = load_model("dqn", run.model_path(i, "final"))
+        with th.no_grad():
+            next(model.q_net.parameters()).add_(1e-3)  # one parameter apart
+        model.save(run.model_path(i, "best"))
+    calls = []
+    real = guard_calibration.calibrate
+    monkeypatch.setattr(
+        guard_calibration, "calibrate", lambda *a, **k: calls.append(a[2]) or real(*a, **k)
+    )
+    guard_calibration.guard_run(cfg, run, "heuristic", VALIDATION_SEED)
+    assert calls == ["heuristic", "heuristic"]  # final, then best
+
+
+@pytest.mark.skipif(not can_fork(), reason="parallel calibration needs the fork start method")
+def test_calibration_played_in_forked_workers_gives_one_process_results(tmp_path: Path) -> None:
+    from gantry_sb3.learning.evaluation import better_rule
+    from gantry_sb3.learning.guard_calibration import play_calibration
+    from gantry_sb3.learning.models import load_model
+    from gantry_sb3.learning.trainer import VALIDATION_SEED
+
+    cfg, run = _guarded_run(tmp_path)
+    models = [load_model("dqn", run.model_path(i, "final")) for i in range(cfg.n_agents)]
+    offsets = advice_offsets(cfg.line, cfg.env, False, "heuristic")
+    seen = []
+    for jobs in (1, 2, 3):
+        for model, offset in zip(models, offsets, strict=True):
+            model.rule_guard = RuleGuard(offset, 0.0, leads=[])  # q0: records its leads
+        scores = play_calibration(models, cfg, 5, 0.2, VALIDATION_SEED, jobs=jobs)
+        guards = [(g.advised, g.deviations, g.leads) for g in (m.rule_guard for m in models)]
+        seen.append((scores, guards))
+    assert len(seen[0][0]) == 5 and seen[0][1][0][0] > 0
+    assert seen[1] == seen[0] and seen[2] == seen[0]
+    one = better_rule(cfg.line, 3, 0.2, VALIDATION_SEED)
+    assert better_rule(cfg.line, 3, 0.2, VALIDATION_SEED, jobs=2) == one

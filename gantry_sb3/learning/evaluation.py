@@ -82,15 +82,21 @@ def run_episodes(
     )
 
 
-def better_rule(line_config: LineConfig, episodes: int, hours: float, seed: int) -> str:
+def better_rule(
+    line_config: LineConfig, episodes: int, hours: float, seed: int, jobs: int = 1
+) -> str:
     """The name of the guide rule (``fifo``, ``heuristic``) of higher mean throughput on these
-    episodes; FIFO on a tie."""
+    episodes; FIFO on a tie. ``jobs`` > 1: the rules play in forked workers where possible."""
+    from gantry_sb3.learning.forked import can_fork, fork_map
     from gantry_sb3.wrappers.advice import GUIDE_RULES
 
-    scores = {
-        name: run_episodes(line_config, rule(), episodes, hours, seed).throughput_per_hour.mean
-        for name, rule in GUIDE_RULES.items()
-    }
+    def mean(name: str) -> float:
+        rule = GUIDE_RULES[name]()
+        return run_episodes(line_config, rule, episodes, hours, seed).throughput_per_hour.mean
+
+    names = list(GUIDE_RULES)
+    means = fork_map(mean, names, jobs) if jobs > 1 and can_fork() else [mean(n) for n in names]
+    scores = dict(zip(names, means, strict=True))
     return max(scores, key=lambda name: scores[name])  # the first, fifo, on a tie
 
 

@@ -11,6 +11,7 @@ threshold nearer the rule.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 from collections.abc import Callable, Sequence
@@ -19,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from gantry_sb3.learning.forked import available_jobs, can_fork, fork_map
 from gantry_sb3.learning.guard import RuleGuard
 
 # Quantiles of the unguarded leads tried as thresholds (0: the learned policy; inf is tried too)
@@ -135,13 +137,72 @@ def _choose(played: dict[str, np.ndarray]) -> str:
     return max(reversed(beats), key=lambda k: played[k].mean()) if beats else "rule"
 
 
+def play_calibration(
+    models: Sequence[Any], cfg: Any, episodes: int, hours: float, seed: int, jobs: int = 1
+) -> list[float]:
+    """The throughput of each calibration episode, the models playing greedy with their guards.
+
+    With ``jobs`` > 1 (and fork available) the episodes are split into consecutive runs played
+    in forked workers; each episode depends on its seed alone, so the throughputs are those of
+    one process, and the workers' guard counters (and leads, while recorded) are added to the
+    models' guards as if played here.
+    """
+    from gantry_sb3.learning.evaluation import evaluate_agents
+
+    guards = [m.rule_guard for m in models]
+
+    def play(part: tuple[int, int]) -> tuple[list[float], list[tuple[int, int, list[float]]]]:
+        """One run of episodes: its throughputs and what it added to each guard's counters (a
+        worker may play several runs on the same copies)."""
+        start, n = part
+        before = [(g.advised, g.deviations, len(g.leads or ())) for g in guards]
+        result = evaluate_agents(
+            models,
+            cfg.line,
+            cfg.env,
+            cfg.training.sarl,
+            episodes=n,
+            hours=hours,
+            seed=seed + start,
+        )
+        added = [
+            (g.advised - a, g.deviations - d, list(g.leads[k:]) if g.leads is not None else [])
+            for g, (a, d, k) in zip(guards, before, strict=True)
+        ]
+        return [e.throughput_per_hour for e in result.episodes], added
+
+    jobs = min(jobs, episodes)
+    if jobs <= 1 or not can_fork():
+        return play((0, episodes))[0]
+    bounds = [round(k * episodes / jobs) for k in range(jobs + 1)]
+    parts = [(a, b - a) for a, b in itertools.pairwise(bounds)]
+    throughputs: list[float] = []
+    for scores, added in fork_map(play, parts, jobs):
+        throughputs.extend(scores)
+        for g, (advised, deviations, leads) in zip(guards, added, strict=True):
+            g.advised += advised
+            g.deviations += deviations
+            if g.leads is not None:
+                g.leads.extend(leads)
+    return throughputs
+
+
+def _same_policy(a: Any, b: Any) -> bool:
+    """Whether two loaded models decide alike: their policies hold the same parameters."""
+    import torch as th
+
+    pa, pb = a.policy.state_dict(), b.policy.state_dict()
+    return pa.keys() == pb.keys() and all(th.equal(pa[k], pb[k]) for k in pa)
+
+
 def guard_run(cfg: Any, run_dir: Any, rule: str, seed: int) -> dict[str, GuardChoice]:
     """Calibrate the guard of a run's saved final and best models and save them again; what
     was tried goes to the run's ``guard.json``.
 
     The calibration plays ``4 × training.validation_episodes`` episodes of
     ``training.guard_minutes`` from ``seed``. A best model that is the final one (the same
-    files) takes the final model's guard without playing again.
+    parameters, as when the last validation was the best) takes the final model's guard
+    without playing again.
 
     :param cfg: the run's :class:`~gantry_sb3.config.run.RunConfig`
     :param run_dir: its :class:`~gantry_sb3.learning.rundir.RunDirectory`
@@ -149,55 +210,42 @@ def guard_run(cfg: Any, run_dir: Any, rule: str, seed: int) -> dict[str, GuardCh
         throughput on the calibration episodes (both must be in ``env.rule_hint``)
     """
     import copy
-    import filecmp
 
-    from gantry_sb3.learning.evaluation import better_rule, evaluate_agents
+    from gantry_sb3.learning.evaluation import better_rule
     from gantry_sb3.learning.models import load_model
     from gantry_sb3.learning.rundir import atomic_write_text, save_models_atomic
 
     t = cfg.training
     episodes, hours = 4 * t.validation_episodes, t.guard_minutes / 60.0
+    jobs = available_jobs()
     if rule == "auto":  # judged as the guard is: the rule of the training may differ
         hinted = list(cfg.env.rule_hint)
         if len(hinted) > 1:
-            rule = better_rule(cfg.line, episodes, hours, seed)
+            rule = better_rule(cfg.line, episodes, hours, seed, jobs=jobs)
         else:  # one hinted rule; none: the advice check below says env.rule_hint must name it
             rule = hinted[0] if hinted else "fifo"
     offsets = advice_offsets(cfg.line, cfg.env, t.sarl, rule)
     choices: dict[str, GuardChoice] = {}
-    paths = {
-        which: [run_dir.model_path(i, which) for i in range(cfg.n_agents)]
-        for which in ("final", "best")
-    }
-    same = all(p.is_file() for ps in paths.values() for p in ps) and all(
-        filecmp.cmp(f, b, shallow=False) for f, b in zip(paths["final"], paths["best"], strict=True)
-    )
-    guards: list[Any] = []
+    loaded: dict[str, list[tuple[Any, Any]]] = {}  # which -> [(model, path)], final first
     for which in ("final", "best"):
-        if not all(p.is_file() for p in paths[which]):
-            continue
-        models = [load_model(cfg.agent.algo, p) for p in paths[which]]
-        if which == "best" and same:
-            for model, guard in zip(models, guards, strict=True):
-                model.rule_guard = copy.deepcopy(guard)
+        paths = [run_dir.model_path(i, which) for i in range(cfg.n_agents)]
+        if all(p.is_file() for p in paths):
+            loaded[which] = [(load_model(cfg.agent.algo, p), p) for p in paths]
+    for which, saves in loaded.items():
+        models = [m for m, _ in saves]
+        final = [m for m, _ in loaded.get("final", [])] if which == "best" else []
+        if final and all(_same_policy(f, b) for f, b in zip(final, models, strict=True)):
+            # Best is the final model (saved apart: the files differ, the parameters do not)
+            for model, done in zip(models, final, strict=True):
+                model.rule_guard = copy.deepcopy(done.rule_guard)
             choices[which] = choices["final"]
         else:
 
             def validate(models: list[Any] = models) -> list[float]:
-                result = evaluate_agents(
-                    models,
-                    cfg.line,
-                    cfg.env,
-                    t.sarl,
-                    episodes=episodes,
-                    hours=hours,
-                    seed=seed,
-                )
-                return [e.throughput_per_hour for e in result.episodes]
+                return play_calibration(models, cfg, episodes, hours, seed, jobs)
 
             choices[which] = calibrate(models, offsets, rule, validate)
-            guards = [m.rule_guard for m in models]
-        save_models_atomic(list(zip(models, paths[which], strict=True)))
+        save_models_atomic(saves)
     text = json.dumps({k: c.as_dict() for k, c in choices.items()}, indent=2) + "\n"
     atomic_write_text(run_dir.root / "guard.json", text)
     return choices
@@ -211,4 +259,5 @@ __all__ = [
     "advice_offsets",
     "calibrate",
     "guard_run",
+    "play_calibration",
 ]

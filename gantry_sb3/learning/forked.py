@@ -1,0 +1,67 @@
+"""Plays of episodes spread over forked worker processes.
+
+Evaluating a guard's candidate thresholds plays the same loaded models on many independent
+episodes: CPU-bound Python, so threads do not help, and the models (with their guards) are
+costly to pickle. A forked child inherits them as they are; only the items to play and the
+results cross the pipe. Fork is Linux's default and safe here because the children run numpy
+play code only; elsewhere (no fork, or one core) the caller plays in-process.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import sys
+import warnings
+from collections.abc import Callable, Sequence
+from typing import Any, TypeVar
+
+T = TypeVar("T")
+R = TypeVar("R")
+
+# The function the forked workers call: set just before the pool forks, so the children inherit
+# it (a closure over loaded models cannot be pickled, and need not be).
+_TASK: Callable[[Any], Any] | None = None
+
+
+def _call(item: Any) -> Any:
+    assert _TASK is not None, "called outside fork_map"
+    return _TASK(item)
+
+
+def available_jobs() -> int:
+    """Processors this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def can_fork() -> bool:
+    """Whether :func:`fork_map` may fork here (Linux with the fork start method)."""
+    return sys.platform.startswith("linux") and "fork" in multiprocessing.get_all_start_methods()
+
+
+def fork_map(fn: Callable[[T], R], items: Sequence[T], jobs: int) -> list[R]:
+    """``[fn(x) for x in items]``, each call in one of ``jobs`` forked workers (results in
+    order). What ``fn`` changes in its process stays there, and a worker may take several
+    items: ``fn`` should return what the caller needs of one call (e.g. counts it added).
+
+    Needs :func:`can_fork`; ``jobs`` is capped at ``len(items)``.
+    """
+    if not can_fork():
+        raise RuntimeError("fork_map needs the fork start method (Linux)")
+    global _TASK
+    _TASK = fn
+    try:
+        with warnings.catch_warnings():
+            # Python 3.12 warns on fork in a process with threads (TensorBoard's writer): the
+            # children take no lock those threads hold, they only play episodes
+            warnings.simplefilter("ignore", DeprecationWarning)
+            with multiprocessing.get_context("fork").Pool(max(1, min(jobs, len(items)))) as pool:
+                return pool.map(_call, items, chunksize=1)
+    finally:
+        _TASK = None
+
+
+__all__ = ["available_jobs", "can_fork", "fork_map"]
