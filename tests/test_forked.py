@@ -33,3 +33,26 @@ def test_what_a_child_changes_stays_in_the_child() -> None:
 
 def test_available_jobs_is_at_least_one() -> None:
     assert available_jobs() >= 1
+
+
+@needs_fork
+def test_fork_map_returns_under_a_parent_that_turns_sigterm_into_a_stop_request() -> None:
+    # `train` handles SIGTERM as a graceful stop; inherited by the workers, it once kept a
+    # terminated worker alive and the pool's join hung after the rule guard's calibration
+    import subprocess
+    import sys
+
+    code = (  # a handler that blocks, as `train`'s may on locks of threads a fork left behind
+        "import signal, threading\n"
+        "from gantry_sb3.learning.forked import fork_map\n"
+        "held = threading.Lock()\n"
+        "held.acquire()\n"
+        "signal.signal(signal.SIGTERM, lambda *a: held.acquire())\n"
+        "for _ in range(5):\n"
+        "    assert fork_map(lambda x: x + 1, [1, 2, 3], jobs=2) == [2, 3, 4]\n"
+        "print('done')\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True
+    )
+    assert out.stdout.strip() == "done"

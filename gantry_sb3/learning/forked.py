@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import signal
 import sys
 import warnings
 from collections.abc import Callable, Sequence
@@ -27,6 +28,14 @@ _TASK: Callable[[Any], Any] | None = None
 def _call(item: Any) -> Any:
     assert _TASK is not None, "called outside fork_map"
     return _TASK(item)
+
+
+def _child_signals() -> None:
+    # A forked worker inherits the parent's handlers: `train` turns SIGTERM into a graceful
+    # stop request, so a terminated worker would live on and the pool's join would hang. A
+    # worker dies on SIGTERM; Ctrl-C (sent to the whole group) is for the parent to handle.
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def available_jobs() -> int:
@@ -58,8 +67,19 @@ def fork_map(fn: Callable[[T], R], items: Sequence[T], jobs: int) -> list[R]:
             # Python 3.12 warns on fork in a process with threads (TensorBoard's writer): the
             # children take no lock those threads hold, they only play episodes
             warnings.simplefilter("ignore", DeprecationWarning)
-            with multiprocessing.get_context("fork").Pool(max(1, min(jobs, len(items)))) as pool:
-                return pool.map(_call, items, chunksize=1)
+            pool = multiprocessing.get_context("fork").Pool(
+                max(1, min(jobs, len(items))), initializer=_child_signals
+            )
+        try:
+            results = pool.map(_call, items, chunksize=1)
+        except BaseException:
+            pool.terminate()
+            raise
+        else:
+            pool.close()  # the workers finish their queue and exit
+        finally:
+            pool.join()
+        return results
     finally:
         _TASK = None
 
