@@ -258,6 +258,28 @@ def test_the_onnx_graph_takes_the_guarded_action(tmp_path: Path, threshold: floa
         assert features[guard["advice_features_from"]].startswith("heuristic advises ")
 
 
+def _save_final_as_best(cfg: Any, run: Any, change: Any) -> None:
+    """Save each agent's final model, after ``change(model)``, as the run's best."""
+    from gantry_sb3.learning.models import load_model
+
+    for i in range(cfg.n_agents):
+        model = load_model("dqn", run.model_path(i, "final"))
+        change(model)
+        model.save(run.model_path(i, "best"))
+
+
+def _record_calibrations(monkeypatch: pytest.MonkeyPatch) -> list[str]:
+    """The rule of every calibrate() call guard_run makes from now on (it still calibrates)."""
+    from gantry_sb3.learning import guard_calibration
+
+    calls: list[str] = []
+    real = guard_calibration.calibrate
+    monkeypatch.setattr(
+        guard_calibration, "calibrate", lambda *a, **k: calls.append(a[2]) or real(*a, **k)
+    )
+    return calls
+
+
 def test_auto_takes_the_better_rule_on_the_calibration_episodes_and_a_best_that_is_final_plays_once(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -267,18 +289,12 @@ def test_auto_takes_the_better_rule_on_the_calibration_episodes_and_a_best_that_
     from gantry_sb3.learning.trainer import VALIDATION_SEED
 
     cfg, run = _guarded_run(tmp_path)
+    # Best is the final model saved apart, as at a last validation that was the best: the same
+    # parameters in a file of other bytes (a counter the policy does not read)
+    _save_final_as_best(cfg, run, lambda model: setattr(model, "_n_calls", model._n_calls + 1))
     for i in range(cfg.n_agents):
-        # Best is the final model saved apart, as at a last validation that was the best: the
-        # same parameters in a file of other bytes (a counter the policy does not read)
-        model = load_model("dqn", run.model_path(i, "final"))
-        model._n_calls += 1
-        model.save(run.model_path(i, "best"))
         assert run.model_path(i, "best").read_bytes() != run.model_path(i, "final").read_bytes()
-    calls = []
-    real = guard_calibration.calibrate
-    monkeypatch.setattr(
-        guard_calibration, "calibrate", lambda *a, **k: calls.append(a[2]) or real(*a, **k)
-    )
+    calls = _record_calibrations(monkeypatch)
     choices = guard_calibration.guard_run(cfg, run, "auto", VALIDATION_SEED)
     t = cfg.training
     expected = better_rule(
@@ -298,20 +314,15 @@ def test_a_best_model_other_than_the_final_one_is_calibrated_on_its_own(
     import torch as th
 
     from gantry_sb3.learning import guard_calibration
-    from gantry_sb3.learning.models import load_model
     from gantry_sb3.learning.trainer import VALIDATION_SEED
 
-    cfg, run = _guarded_run(tmp_path)
-    for i in range(cfg.n_agents):
-        model = load_model("dqn", run.model_path(i, "final"))
+    def one_parameter_apart(model: Any) -> None:
         with th.no_grad():
-            next(model.q_net.parameters()).add_(1e-3)  # one parameter apart
-        model.save(run.model_path(i, "best"))
-    calls = []
-    real = guard_calibration.calibrate
-    monkeypatch.setattr(
-        guard_calibration, "calibrate", lambda *a, **k: calls.append(a[2]) or real(*a, **k)
-    )
+            next(model.q_net.parameters()).add_(1e-3)
+
+    cfg, run = _guarded_run(tmp_path)
+    _save_final_as_best(cfg, run, one_parameter_apart)
+    calls = _record_calibrations(monkeypatch)
     guard_calibration.guard_run(cfg, run, "heuristic", VALIDATION_SEED)
     assert calls == ["heuristic", "heuristic"]  # final, then best
 
