@@ -3,8 +3,9 @@
 Evaluating a guard's candidate thresholds plays the same loaded models on many independent
 episodes: CPU-bound Python, so threads do not help, and the models (with their guards) are
 costly to pickle. A forked child inherits them as they are; only the items to play and the
-results cross the pipe. Fork is Linux's default and safe here because the children run numpy
-play code only; elsewhere (no fork, or one core) the caller plays in-process.
+results cross the pipe. The children only play episodes and take no lock that the parent's
+other threads (TensorBoard's writer) may hold, so forking is safe here. Without fork (not
+Linux) or with one processor the callers play in-process.
 """
 
 from __future__ import annotations
@@ -64,8 +65,7 @@ def fork_map(fn: Callable[[T], R], items: Sequence[T], jobs: int) -> list[R]:
     _TASK = fn
     try:
         with warnings.catch_warnings():
-            # Python 3.12 warns on fork in a process with threads (TensorBoard's writer): the
-            # children take no lock those threads hold, they only play episodes
+            # Python 3.12 warns on fork in a process with threads: see the module's doc
             warnings.simplefilter("ignore", DeprecationWarning)
             pool = multiprocessing.get_context("fork").Pool(
                 max(1, min(jobs, len(items))), initializer=_child_signals

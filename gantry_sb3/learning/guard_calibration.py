@@ -149,7 +149,7 @@ def play_calibration(
     """
     from gantry_sb3.learning.evaluation import evaluate_agents
 
-    guards = [m.rule_guard for m in models]
+    guards = [m.rule_guard for m in models if m.rule_guard is not None]
 
     def play(part: tuple[int, int]) -> tuple[list[float], list[tuple[int, int, list[float]]]]:
         """One run of episodes: its throughputs and what it added to each guard's counters (a
