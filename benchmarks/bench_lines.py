@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import shlex
@@ -40,6 +41,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import suite
 
 from gantry_sb3.config.files import load_preset, preset_names
+from gantry_sb3.config.line import LineConfig
+from gantry_sb3.sim.ceiling import expected_ceiling
 from gantry_sb3.sim.generator import describe, generate_line, line_file_mapping
 
 # name: (generator seed, pinned features). Seeds 9101.. were picked once, before training.
@@ -208,14 +211,28 @@ def _guard_choice(c: dict[str, Any]) -> str:
     return f"q{c['quantile']:g} ({100 * max(c['deviation_share']):.0f}% off the rule)"
 
 
+def ceilings(entries: list[suite.Entry], args: argparse.Namespace) -> dict[str, float]:
+    """Each entry's expected ceiling (gantry_sb3.sim.ceiling) over the validation episodes."""
+    out = {}
+    for e in entries:
+        data, _budget = suite.entry_config(e, args)
+        line = LineConfig.model_validate(data.get("line") or {})
+        out[e.label] = expected_ceiling(line, args.val_hours * 3600.0).limit_per_hour
+    return out
+
+
 def table(
-    entries: list[suite.Entry], results: dict[tuple[int, int], dict[str, Any]], seeds: int
+    entries: list[suite.Entry],
+    results: dict[tuple[int, int], dict[str, Any]],
+    seeds: int,
+    ceiling: dict[str, float],
 ) -> str:
     head = (
         "| line | what | seeds | learned best /h: mean (worst) | final /h: mean (worst) | FIFO /h "
         "| heuristic /h | vs best rule | seeds beating it | final ÷ best (worst seed) | bound /h "
+        "| expected ceiling /h (room over the best rule) "
         "| train wall /run | validation reaches the rule at episode | guard on best (per seed) |\n"
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
     )
     rows = []
     summaries = {}
@@ -225,14 +242,15 @@ def table(
         if sm is None:
             failed = [r for r in runs if "error" in r]
             why = f"failed: {failed[0]['error']}" if failed else "not run yet"
-            rows.append(f"| {e.label} | {e.study} | 0 | {why} | | | | | | | | | | |")
+            rows.append(f"| {e.label} | {e.study} | 0 | {why} | | | | | | | | | | | |")
             continue
+        sm["room"] = 100.0 * (ceiling[e.label] / sm["rule"] - 1.0) if sm["rule"] > 0 else math.nan
         summaries[e.label] = sm
         rows.append(
             f"| {e.label} | {e.study} | {sm['seeds']} | {sm['best']:.1f} ({sm['worst']:.1f}) "
             f"| {sm['final']:.1f} ({sm['worst_final']:.1f}) | {sm['fifo']:.1f} | {sm['heuristic']:.1f} "
             f"| {sm['vs_rule']:+.1f}% | {sm['beat']} of {sm['seeds']} | {sm['final_of_best']:.3f} "
-            f"| {sm['bound']:.1f} | {sm['wall']:.0f} s "
+            f"| {sm['bound']:.1f} | {ceiling[e.label]:.1f} ({sm['room']:+.1f}%) | {sm['wall']:.0f} s "
             f"| {', '.join(sm['to_rule'])} | {', '.join(sm['guard']) or 'off'} |"
         )
     return head + "\n".join(rows) + "\n\n" + targets(entries, summaries)
@@ -258,7 +276,9 @@ def targets(entries: list[suite.Entry], sm: dict[str, dict[str, Any]]) -> str:
         avg = _mean([sm[g]["vs_rule"] for g in gen])
         lines.append(
             f"- Generated lines, mean gain over the best rule: {avg:+.1f}% over {len(gen)} "
-            f"line(s) (target +3%)"
+            f"line(s) (target +3%); the room the expected ceiling leaves over the best rule: "
+            f"{_mean([sm[g]['room'] for g in gen]):+.1f}% on average, the most any controller "
+            "could gain there (a negative room: the rule's sample mean is above the ceiling by chance)"
         )
     return "\n".join(lines) + "\n"
 
@@ -327,6 +347,7 @@ def main() -> None:
     jobs = [(k, s) for s in range(args.seeds) for k in range(len(entries))]  # seed 0 of all first
     if not args.report:
         jobs = [(k, s) for k, s in jobs if s >= args.skip_seeds]
+    limits = ceilings(entries, args)
     docs = Path(args.docs)
     docs.parent.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
@@ -351,7 +372,7 @@ def main() -> None:
                 else ""
             )
             + "\n\n"
-            + table(entries, results, args.seeds)
+            + table(entries, results, args.seeds, limits)
         )
         docs.write_text(text)
         return text

@@ -17,14 +17,19 @@ def bound_command(
     hours: Annotated[float, typer.Option(help="episode length the bound is for")] = 2.0,
     json_out: JsonOpt = False,
 ) -> None:
-    """Upper bound on the parts any controller can finish in an episode; each term, see docs/bound.md."""
+    """Upper bound on the parts any controller can finish in an episode; each term, see docs/bound.md.
+
+    Also the expected ceiling: the most any controller can finish on average, from the mean
+    arrival interval and the parts failures scrap (gantry_sb3/sim/ceiling.py)."""
     from gantry_sb3.sim.bound import throughput_bound
+    from gantry_sb3.sim.ceiling import expected_ceiling
 
     check_hours(hours)
     cfg = line_config(preset, config)
     b = throughput_bound(cfg, hours * 3600.0)
+    c = expected_ceiling(cfg, hours * 3600.0)
     if json_out:
-        typer.echo(json.dumps({"hours": hours, **b.as_dict()}))
+        typer.echo(json.dumps({"hours": hours, **b.as_dict(), "expected_ceiling": c.as_dict()}))
         return
     typer.echo(
         f"upper bound: {b.per_hour:.1f} parts/h, at most {b.max_finished} parts in {hours:g} h, "
@@ -40,3 +45,9 @@ def bound_command(
     for t in b.terms:
         mark = "*" if t.name == b.binding else " "
         typer.echo(f"{mark} {t.name:32s} {t.max_finished:6d} {t.per_hour:8.1f}  {t.note}")
+    typer.echo(
+        f"expected ceiling: {c.limit_per_hour:.1f} parts/h on average over episodes "
+        f"(binding: {c.binding}; arrivals and scrap {c.per_hour:.1f}/h: at most "
+        f"{c.expected_arrivals:.1f} arrivals in time to be finished, {100 * c.survival:.1f}% "
+        "of them not scrapped by failures)"
+    )
