@@ -155,3 +155,13 @@ def test_bound_command_prints_and_exports_the_ceiling() -> None:
     )
     assert js["expected_ceiling"]["survival"] == pytest.approx(c.survival)
     assert js["expected_ceiling"]["limit_per_hour"] == pytest.approx(c.limit_per_hour)
+
+
+def test_simulate_reports_the_ceiling() -> None:
+    runner = CliRunner()
+    c = expected_ceiling(load_line_config("exp5-failures-restricted"), 1800.0)
+    args = ["simulate", "-p", "exp5-failures-restricted", "--episodes", "1", "--hours", "0.5"]
+    js = json.loads(runner.invoke(app, [*args, "--json"]).stdout)
+    assert js["expected_ceiling_per_hour"] == pytest.approx(c.limit_per_hour)
+    text = runner.invoke(app, args).stdout
+    assert f"expected ceiling {c.limit_per_hour:.1f}/h" in text

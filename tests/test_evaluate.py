@@ -71,6 +71,7 @@ def test_evaluate_run_directory_json(runs: dict[str, Path], mode: str) -> None:
     assert d["fifo_throughput_per_hour"]["mean"] > 100
     assert d["upper_bound_per_hour"] >= d["fifo_throughput_per_hour"]["max"]
     assert d["throughput_per_hour"]["max"] <= d["upper_bound_per_hour"]
+    assert 0 < d["expected_ceiling_per_hour"] <= d["upper_bound_per_hour"]
     saved = json.loads((runs[mode] / "evaluation_best.json").read_text())
     assert saved["throughput_per_hour"] == d["throughput_per_hour"]
 

@@ -72,6 +72,7 @@ def evaluate_command(
     from gantry_sb3.learning.rundir import RunDirectory
     from gantry_sb3.sim import FifoController, HeuristicController
     from gantry_sb3.sim.bound import throughput_bound
+    from gantry_sb3.sim.ceiling import expected_ceiling
 
     check_hours(hours)
     check_seed(seed)
@@ -125,6 +126,7 @@ def evaluate_command(
 
         planner = run_episodes(cfg.line, RolloutPlanner(seed=seed), **kw)
     bound = throughput_bound(cfg.line, hours * 3600.0)
+    ceiling = expected_ceiling(cfg.line, hours * 3600.0)
     out = {
         "models": [str(p) for p in paths],
         "model": model.value if run_dir is not None else "given",
@@ -138,6 +140,7 @@ def evaluate_command(
         "heuristic_throughput_per_hour": heuristic.throughput_per_hour.as_dict(),
         "random_throughput_per_hour": random.throughput_per_hour.as_dict(),
         "upper_bound_per_hour": bound.per_hour,
+        "expected_ceiling_per_hour": ceiling.limit_per_hour,
         "percent_of_bound": {
             "learned": of_bound(bound, learned.throughput_per_hour.mean),
             "fifo": of_bound(bound, fifo.throughput_per_hour.mean),
@@ -201,6 +204,7 @@ def evaluate_command(
             )
         )
     typer.echo(f"bound      {bound.per_hour:.1f} ({bound.binding})")
+    typer.echo(f"ceiling    {ceiling.limit_per_hour:.1f} on average ({ceiling.binding})")
     if trace is not None:
         typer.echo(f"trace of the models' episode of seed {seed}: {trace}")
     if saved is not None:

@@ -91,6 +91,7 @@ def simulate_command(
     """Run a hand-written controller or the look-ahead planner on a line and report throughput."""
     from gantry_sb3.sim import make_line, run_episode
     from gantry_sb3.sim.bound import throughput_bound
+    from gantry_sb3.sim.ceiling import expected_ceiling
     from gantry_sb3.sim.stats import by_product, summarize
 
     check_hours(hours)
@@ -122,6 +123,7 @@ def simulate_command(
         summarize([r.actions_per_hour[i] for r in results]).mean for i in range(line.n_loaders)
     ]
     bound = throughput_bound(cfg, hours * 3600.0)
+    ceiling = expected_ceiling(cfg, hours * 3600.0)
     products = by_product(results, cfg.product_names) if cfg.products else None
     if json_out:
         out = {
@@ -141,6 +143,7 @@ def simulate_command(
             ],
             "bound_per_hour": bound.per_hour,
             "percent_of_bound": of_bound(bound, tput.mean),
+            "expected_ceiling_per_hour": ceiling.limit_per_hour,
             "trace": str(trace) if trace is not None else None,
         }
         if policy.value == "rollout":
@@ -154,6 +157,10 @@ def simulate_command(
     )
     typer.echo(f"throughput/h   {tput}  {of_bound_text(bound, tput.mean)}")
     typer.echo(f"finished parts {finished}")
+    typer.echo(
+        f"expected ceiling {ceiling.limit_per_hour:.1f}/h: the most any controller can finish "
+        f"on average ({ceiling.binding})"
+    )
     for name, figures in (products or {}).items():
         typer.echo(f"  {name}: {_per_hour_text(figures)}")
     for i, a in enumerate(per_loader):
