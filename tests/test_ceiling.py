@@ -11,26 +11,15 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from test_bound import SINGLE  # the bound's hand-computed line: start-up 22 s, a part every 4 s
 from typer.testing import CliRunner
 
 from gantry_sb3.cli.app import app
 from gantry_sb3.config.files import load_line_config
-from gantry_sb3.sim import FifoController, HeuristicController, Line, LineConfig, LoaderConfig
+from gantry_sb3.sim import FifoController, HeuristicController, Line, LineConfig
 from gantry_sb3.sim.bound import throughput_bound
 from gantry_sb3.sim.ceiling import expected_arrivals, expected_ceiling, processing_survival
 from gantry_sb3.sim.generator import generate_line
-
-# The bound's hand-computed line: first delivery at 22 s, a part every 4 s (test_bound.py).
-SINGLE = LineConfig(
-    steps=2,
-    machines_per_step=1,
-    travel_times=[1.0, 2.0, 3.0],
-    load_time=1.0,
-    unload_time=1.0,
-    processing_times=5.0,
-    arrival_interval=4.0,
-    loaders=[LoaderConfig(area=("Conveyor_In", "Conveyor_Out"))],
-)
 
 
 def test_fixed_arrivals_without_failures_count_the_arrivals_in_time() -> None:
