@@ -20,7 +20,9 @@ So E[finished] ≤ Σ_p S_p · E[arrivals of p by T − F]: the shares of the se
 cycle's counts plus one cycle for a ``product_sequence``. It is a bound on the mean over
 episodes, not on each one: a finite sample of episodes can exceed it by chance (by about its
 standard error). The limit to compare a controller's mean with is the lower of this and the
-sure bound (:attr:`ExpectedCeiling.limit_per_hour`).
+sure bound (:attr:`ExpectedCeiling.limit_per_hour`). The scrap term is the built-in line's
+failure model; an external simulator that fails machines otherwise (by calendar time, say) is
+not covered by it.
 """
 
 from __future__ import annotations
