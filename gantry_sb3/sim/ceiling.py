@@ -9,7 +9,7 @@ no controller changes bound the mean:
   intervals X (a pause while Conveyor_In is full only delays them). A part finished by T
   arrived by T − F, where F is the bound's start-up (the fastest route from Conveyor_In to
   Conveyor_Out). By Lorden's inequality the expected number of arrivals in [0, t] is at most
-  t / E[X] + E[X²] / E[X]² (exactly t / X + 1 for a fixed interval that divides t).
+  t / E[X] + E[X²] / E[X]² (for a fixed interval X it is exactly ⌊t / X⌋ + 1).
 * **scrap**: a machine's time to failure is exponential (MTBF) and runs only while it
   processes, so each processing of duration P fails, and its workpiece is scrapped, with
   probability 1 − exp(−P / MTBF), whatever happened before. A part of product p survives its
