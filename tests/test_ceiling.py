@@ -132,6 +132,13 @@ def test_episode_length_must_be_positive() -> None:
         expected_ceiling(SINGLE, 0.0)
 
 
+def test_a_given_bound_is_used_only_for_its_own_episode_length() -> None:
+    b = throughput_bound(SINGLE, 600.0)
+    assert expected_ceiling(SINGLE, 600.0, bound=b) == expected_ceiling(SINGLE, 600.0)
+    with pytest.raises(ValueError, match=r"bound is for episodes of 600\.0 s"):
+        expected_ceiling(SINGLE, 700.0, bound=b)
+
+
 def test_bound_command_prints_and_exports_the_ceiling() -> None:
     runner = CliRunner()
     cfg = load_line_config("exp5-failures-restricted")

@@ -27,7 +27,7 @@ def bound_command(
     check_hours(hours)
     cfg = line_config(preset, config)
     b = throughput_bound(cfg, hours * 3600.0)
-    c = expected_ceiling(cfg, hours * 3600.0)
+    c = expected_ceiling(cfg, hours * 3600.0, bound=b)
     if json_out:
         typer.echo(json.dumps({"hours": hours, **b.as_dict(), "expected_ceiling": c.as_dict()}))
         return

@@ -126,7 +126,7 @@ def evaluate_command(
 
         planner = run_episodes(cfg.line, RolloutPlanner(seed=seed), **kw)
     bound = throughput_bound(cfg.line, hours * 3600.0)
-    ceiling = expected_ceiling(cfg.line, hours * 3600.0)
+    ceiling = expected_ceiling(cfg.line, hours * 3600.0, bound=bound)
     out = {
         "models": [str(p) for p in paths],
         "model": model.value if run_dir is not None else "given",

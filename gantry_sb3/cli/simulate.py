@@ -123,7 +123,7 @@ def simulate_command(
         summarize([r.actions_per_hour[i] for r in results]).mean for i in range(line.n_loaders)
     ]
     bound = throughput_bound(cfg, hours * 3600.0)
-    ceiling = expected_ceiling(cfg, hours * 3600.0)
+    ceiling = expected_ceiling(cfg, hours * 3600.0, bound=bound)
     products = by_product(results, cfg.product_names) if cfg.products else None
     if json_out:
         out = {

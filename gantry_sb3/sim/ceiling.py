@@ -31,7 +31,7 @@ import math
 from dataclasses import dataclass
 
 from gantry_sb3.config.line import LineConfig
-from gantry_sb3.sim.bound import throughput_bound
+from gantry_sb3.sim.bound import ThroughputBound, throughput_bound
 
 
 @dataclass(frozen=True)
@@ -91,9 +91,22 @@ def expected_arrivals(seconds: float, interval: float | tuple[float, float]) -> 
     return seconds / mean + second_moment / mean**2
 
 
-def expected_ceiling(config: LineConfig, episode_seconds: float = 7200.0) -> ExpectedCeiling:
-    """Upper bound on the mean parts finished per episode of the given length (module docstring)."""
-    sure = throughput_bound(config, episode_seconds)  # also checks episode_seconds
+def expected_ceiling(
+    config: LineConfig, episode_seconds: float = 7200.0, bound: ThroughputBound | None = None
+) -> ExpectedCeiling:
+    """Upper bound on the mean parts finished per episode of the given length (module docstring).
+
+    ``bound``: the line's :func:`throughput_bound` for the same episode length, where the
+    caller has it already (it is a linear programme; computed here otherwise).
+    """
+    if bound is None:
+        sure = throughput_bound(config, episode_seconds)  # also checks episode_seconds
+    elif bound.episode_seconds != float(episode_seconds):
+        raise ValueError(
+            f"bound is for episodes of {bound.episode_seconds} s, not {episode_seconds} s"
+        )
+    else:
+        sure = bound
     T = float(episode_seconds)
     arrivals = expected_arrivals(T - sure.first_delivery_seconds, config.arrival_interval)
     mtbf = config.failures.mtbf if config.failures.enabled else math.inf
