@@ -148,7 +148,7 @@ def guarded(r: dict[str, Any], args: argparse.Namespace) -> dict[str, Any]:
     run = Path(r["run"])
     out = run.with_name(run.name + "-guarded")
     cache = out / "guarded.json"
-    if not cache.is_file():
+    if not cache.is_file() or _before_confirmation(json.loads(cache.read_text())["guard"]):
         shutil.rmtree(out, ignore_errors=True)
         shutil.copytree(run, out, ignore=shutil.ignore_patterns("checkpoint", "tensorboard"))
         g = subprocess.run(suite.cli("guard", str(out)), capture_output=True, text=True)
@@ -166,6 +166,13 @@ def guarded(r: dict[str, Any], args: argparse.Namespace) -> dict[str, Any]:
         cache.write_text(json.dumps(evals, indent=1))
     evals = json.loads(cache.read_text())
     return {**r, **evals, "run": r["run"]}
+
+
+def _before_confirmation(guard: dict[str, Any]) -> bool:
+    """Whether a cached guard was calibrated before the winner was confirmed on held-out
+    episodes and would now be tried again: it deviates from the rule and records no
+    confirmation (where the rule won, the guard is as it would be today)."""
+    return any(c["quantile"] is not None and "confirmed" not in c for c in guard.values())
 
 
 def _mean(values: list[float]) -> float:
@@ -205,9 +212,11 @@ def entry_summary(runs: list[dict[str, Any]]) -> dict[str, Any] | None:
 
 
 def _guard_choice(c: dict[str, Any]) -> str:
-    """What a guard calibration chose: 'rule', or the quantile and its deviation share."""
+    """What a guard calibration chose: 'rule' (with the winner the held-out episodes did not
+    confirm), or the quantile and its deviation share."""
     if c["quantile"] is None:
-        return "rule"
+        unconfirmed = [k for k in c.get("confirmed", {}) if k != "rule"]
+        return f"rule ({unconfirmed[0]} unconfirmed)" if unconfirmed else "rule"
     return f"q{c['quantile']:g} ({100 * max(c['deviation_share']):.0f}% off the rule)"
 
 

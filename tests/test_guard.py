@@ -120,6 +120,44 @@ def test_a_gain_within_the_episodes_noise_keeps_the_rule() -> None:
     assert steady.quantile == 0.9  # all three deviating candidates tie: the nearest the rule
 
 
+def test_the_calibrations_winner_must_beat_the_rule_again_on_held_out_episodes() -> None:
+    model = _Model()
+    rule = [50.0, 60.0, 40.0, 55.0]
+
+    def validate() -> list[float]:  # the learned policy ahead by 1.0 on every episode
+        guard = model.rule_guard
+        if guard.leads is not None:
+            guard.leads.extend([0.5, 1.0])
+        return rule if math.isinf(guard.threshold) else [r + 1.0 for r in rule]
+
+    def confirm(gains: list[float], played: list[float]) -> list[float]:
+        played.append(model.rule_guard.threshold)
+        held_out = [45.0, 58.0, 61.0, 52.0]
+        if math.isinf(model.rule_guard.threshold):
+            return held_out
+        return [r + g for r, g in zip(held_out, gains, strict=True)]
+
+    played: list[float] = []
+    kept = calibrate([model], [0], "fifo", validate, confirm=lambda: confirm([0.5] * 4, played))
+    assert kept.quantile == 0.9 and kept.confirmed == {"q0.9": 54.5, "rule": 54.0}
+    assert played == [0.95, math.inf]  # the winner's threshold (q0.9 of the leads), then the rule
+    assert model.rule_guard.threshold == 0.95 and kept.deviation_share == [0.0]
+    # Behind the rule on the held-out episodes: the rule
+    lost = calibrate([model], [0], "fifo", validate, confirm=lambda: confirm([-1.0] * 4, []))
+    assert lost.quantile == math.inf and model.rule_guard.threshold == math.inf
+    assert lost.confirmed == {"q0.9": 53.0, "rule": 54.0}
+    assert lost.tried == kept.tried  # the calibration itself is unchanged
+    # Ahead by 0.5 on average but within one standard error (−2 to +3): the rule
+    noisy = calibrate(
+        [model], [0], "fifo", validate, confirm=lambda: confirm([3.0, -2.0, 3.0, -2.0], [])
+    )
+    assert noisy.confirmed["q0.9"] > noisy.confirmed["rule"] and noisy.quantile == math.inf
+    # The rule won the calibration: nothing to confirm
+    played.clear()
+    flat = calibrate([_Model()], [0], "fifo", lambda: [50.0], confirm=lambda: played.append(0))
+    assert flat.quantile == math.inf and flat.confirmed == {} and played == []
+
+
 def test_config_needs_the_guide_rules_advice() -> None:
     agent = {"guide_rule": "auto", "rule_guard": True}
     with pytest.raises(ConfigError, match=r"env\.rule_hint must name fifo, heuristic") as err:
@@ -348,3 +386,20 @@ def test_calibration_played_in_forked_workers_gives_one_process_results(tmp_path
     assert seen[1] == seen[0] and seen[2] == seen[0]
     one = better_rule(cfg.line, 3, 0.2, VALIDATION_SEED)
     assert better_rule(cfg.line, 3, 0.2, VALIDATION_SEED, jobs=2) == one
+
+
+def test_the_summary_says_what_the_held_out_episodes_gave() -> None:
+    from gantry_sb3.cli.train import guard_summary
+
+    choice = {
+        "rule": "fifo",
+        "quantile": None,
+        "thresholds": [None],
+        "tried": {"q0": 70.0, "rule": 68.0},
+        "deviation_share": [0.0],
+        "confirmed": {"q0": 66.5, "rule": 69.0},
+    }
+    text = guard_summary({"best": choice})
+    assert "follows fifo wherever it advises" in text
+    assert text.endswith("validated /h: q0 70.0, rule 68.0; held out /h: q0 66.5, rule 69.0")
+    assert "held out" not in guard_summary({"best": {**choice, "confirmed": {}}})

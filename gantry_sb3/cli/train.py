@@ -42,7 +42,9 @@ def guard_summary(choices: dict[str, Any]) -> str:
                 f"deviates from {c['rule']} where its Q leads by more than the q{c['quantile']:g}"
                 f" threshold (up to {share:.1f}% of advised decisions)"
             )
-        lines.append(f"rule guard, {which}: {chose}; validated /h: {tried}")
+        held_out = ", ".join(f"{k} {v:.1f}" for k, v in c.get("confirmed", {}).items())
+        confirmed = f"; held out /h: {held_out}" if held_out else ""
+        lines.append(f"rule guard, {which}: {chose}; validated /h: {tried}{confirmed}")
     return "\n".join(lines)
 
 

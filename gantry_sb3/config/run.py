@@ -181,7 +181,8 @@ class TrainingConfig(_Strict):
     guard_minutes: PositiveFloat = Field(
         default=120.0,
         description="simulated minutes of each of the rule guard's calibration episodes "
-        "(4 × validation_episodes of them; agent.rule_guard): as long as evaluate's, since a "
+        "(4 × validation_episodes of them, as many again to confirm the winner; "
+        "agent.rule_guard): as long as evaluate's, since a "
         "stall that builds up over hours does not show in short episodes",
     )
     best_window: PositiveInt = 10

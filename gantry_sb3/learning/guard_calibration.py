@@ -5,17 +5,20 @@ calibration episodes (seeded like the validation, ``training.guard_minutes`` lon
 leads where it deviates from the rule, and tries thresholds at quantiles of those leads and inf (the
 rule). A threshold that deviates must beat the rule by more than two standard errors of the
 paired episode differences; among those the best mean throughput wins, a tie going to the
-threshold nearer the rule.
+threshold nearer the rule. The winner must then beat the rule again on as many held-out
+episodes, since the pick among several candidates favours the one the calibration episodes
+flattered.
 :func:`guard_run` does so for a run's saved best and final models.
 """
 
 from __future__ import annotations
 
+import functools
 import itertools
 import json
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -29,6 +32,11 @@ GUARD_QUANTILES: tuple[float, ...] = (0.0, 0.5, 0.9)
 # paired differences. One was not enough: a model ahead by 0.4/h on 12 one-hour episodes
 # stalled on 2-hour ones and lost 9% to the rule (docs/results-lines.md, 2026-12-20).
 STANDARD_ERRORS = 2.0
+# The winner's gain on the held-out confirmation episodes must exceed this many standard errors
+# of their paired differences. Without it, a best model ahead by 1.3/h on the calibration
+# episodes (picked among three) lost 2.0/h to FIFO on 50 validation episodes, one of them a
+# stall at 17.5/h (g4-stoch-fail seed 1, docs/results-lines.md, 2026-12-21).
+CONFIRM_STANDARD_ERRORS = 1.0
 
 
 def advice_offset(feature_names: Sequence[str], rule: str) -> int:
@@ -64,6 +72,9 @@ class GuardChoice:
     thresholds: list[float]  # per model
     tried: dict[str, float]  # candidate ("q0", "q0.5", ..., "rule") -> validated throughput
     deviation_share: list[float]  # per model, of the advised decisions in the chosen play
+    # The calibration's winner and the rule on the confirmation episodes (mean throughput);
+    # empty where the rule won the calibration or nothing was held out
+    confirmed: dict[str, float] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -72,6 +83,7 @@ class GuardChoice:
             "thresholds": [None if math.isinf(t) else t for t in self.thresholds],
             "tried": self.tried,
             "deviation_share": self.deviation_share,
+            "confirmed": self.confirmed,
         }
 
 
@@ -81,16 +93,20 @@ def calibrate(
     rule: str,
     validate: Callable[[], Sequence[float]],
     quantiles: Sequence[float] = GUARD_QUANTILES,
+    confirm: Callable[[], Sequence[float]] | None = None,
 ) -> GuardChoice:
     """Set each model's ``rule_guard`` to the threshold that validates best.
 
     A threshold that deviates from the rule is taken only where it beats the rule on the same
     episodes by more than ``STANDARD_ERRORS`` standard errors of the paired differences (a gain
-    the episodes' noise could explain keeps the rule); among those, the highest mean wins.
+    the episodes' noise could explain keeps the rule); among those, the highest mean wins. With
+    ``confirm``, the winner is kept only if it beats the rule on the confirmation episodes too,
+    by more than ``CONFIRM_STANDARD_ERRORS`` standard errors.
 
     :param offsets: per model, the index of ``rule``'s advice block in its observation
     :param validate: plays the models (greedy) on the calibration episodes (the same ones at
         every call); the throughput of each episode
+    :param confirm: like ``validate``, on other episodes held out from the choice
     """
     guards = [RuleGuard(offset, 0.0, leads=[]) for offset in offsets]
     for model, guard in zip(models, guards, strict=True):
@@ -99,9 +115,12 @@ def calibrate(
     shares: dict[str, list[float]] = {}
     levels: dict[str, tuple[float, list[float]]] = {}
 
-    def play(name: str, quantile: float, thresholds: list[float]) -> None:
+    def set_thresholds(thresholds: list[float]) -> None:
         for guard, t in zip(guards, thresholds, strict=True):
             guard.threshold, guard.advised, guard.deviations = t, 0, 0
+
+    def play(name: str, quantile: float, thresholds: list[float]) -> None:
+        set_thresholds(thresholds)
         played[name] = np.asarray(validate(), dtype=float)
         shares[name] = [g.deviations / g.advised if g.advised else 0.0 for g in guards]
         levels[name] = (quantile, thresholds)
@@ -114,11 +133,27 @@ def calibrate(
         play(f"q{q:g}", q, [float(np.quantile(x, q)) if x.size else 0.0 for x in leads])
     play("rule", math.inf, [math.inf] * len(guards))
     name = _choose(played)
+    confirmed: dict[str, float] = {}
+    if name != "rule" and confirm is not None:
+        set_thresholds(levels[name][1])
+        winner = np.asarray(confirm(), dtype=float)
+        set_thresholds(levels["rule"][1])
+        held_out = np.asarray(confirm(), dtype=float)
+        confirmed = {name: float(winner.mean()), "rule": float(held_out.mean())}
+        if not _beats(winner, held_out, CONFIRM_STANDARD_ERRORS):
+            name = "rule"
     quantile, thresholds = levels[name]
-    for guard, t in zip(guards, thresholds, strict=True):
-        guard.threshold, guard.advised, guard.deviations = t, 0, 0
+    set_thresholds(thresholds)
     tried = {k: float(v.mean()) for k, v in played.items()}
-    return GuardChoice(rule, quantile, thresholds, tried, shares[name])
+    return GuardChoice(rule, quantile, thresholds, tried, shares[name], confirmed)
+
+
+def _beats(scores: np.ndarray, rule: np.ndarray, standard_errors: float) -> bool:
+    """Whether ``scores`` beat ``rule`` on the same episodes by more than ``standard_errors``
+    standard errors of the paired differences."""
+    diff = scores - rule
+    se = diff.std(ddof=1) / math.sqrt(diff.size) if diff.size > 1 else 0.0
+    return bool(diff.mean() > standard_errors * se)
 
 
 def _choose(played: dict[str, np.ndarray]) -> str:
@@ -126,14 +161,11 @@ def _choose(played: dict[str, np.ndarray]) -> str:
     ``STANDARD_ERRORS`` standard errors of the paired differences; ``rule`` if none does. A tie
     goes to the candidate tried later (nearer the rule)."""
     rule = played["rule"]
-    beats = []
-    for name, scores in played.items():
-        if name == "rule":
-            continue
-        diff = scores - rule
-        se = diff.std(ddof=1) / math.sqrt(diff.size) if diff.size > 1 else 0.0
-        if diff.mean() > STANDARD_ERRORS * se:
-            beats.append(name)
+    beats = [
+        name
+        for name, scores in played.items()
+        if name != "rule" and _beats(scores, rule, STANDARD_ERRORS)
+    ]
     return max(reversed(beats), key=lambda k: played[k].mean()) if beats else "rule"
 
 
@@ -200,7 +232,7 @@ def guard_run(cfg: Any, run_dir: Any, rule: str, seed: int) -> dict[str, GuardCh
     was tried goes to the run's ``guard.json``.
 
     The calibration plays ``4 × training.validation_episodes`` episodes of
-    ``training.guard_minutes`` from ``seed``. A best model that is the final one (the same
+    ``training.guard_minutes`` from ``seed``, and the confirmation as many from the next seed. A best model that is the final one (the same
     parameters, as when the last validation was the best) takes the final model's guard
     without playing again.
 
@@ -241,10 +273,11 @@ def guard_run(cfg: Any, run_dir: Any, rule: str, seed: int) -> dict[str, GuardCh
             choices[which] = choices["final"]
         else:
 
-            def validate(models: list[Any] = models) -> list[float]:
-                return play_calibration(models, cfg, episodes, hours, seed, jobs)
+            def validate(models: list[Any] = models, start: int = seed) -> list[float]:
+                return play_calibration(models, cfg, episodes, hours, start, jobs)
 
-            choices[which] = calibrate(models, offsets, rule, validate)
+            confirm = functools.partial(validate, models, seed + episodes)
+            choices[which] = calibrate(models, offsets, rule, validate, confirm=confirm)
         save_models_atomic(saves)
     text = json.dumps({k: c.as_dict() for k, c in choices.items()}, indent=2) + "\n"
     atomic_write_text(run_dir.root / "guard.json", text)
@@ -252,6 +285,7 @@ def guard_run(cfg: Any, run_dir: Any, rule: str, seed: int) -> dict[str, GuardCh
 
 
 __all__ = [
+    "CONFIRM_STANDARD_ERRORS",
     "GUARD_QUANTILES",
     "STANDARD_ERRORS",
     "GuardChoice",
