@@ -40,7 +40,7 @@ import yaml
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import suite
 
-from gantry_sb3.config.files import load_preset, preset_names
+from gantry_sb3.config.files import load_preset, preset_names, validate_section
 from gantry_sb3.config.line import LineConfig
 from gantry_sb3.sim.ceiling import expected_ceiling
 from gantry_sb3.sim.generator import describe, generate_line, line_file_mapping
@@ -225,7 +225,7 @@ def ceilings(entries: list[suite.Entry], args: argparse.Namespace) -> dict[str, 
     out = {}
     for e in entries:
         data, _budget = suite.entry_config(e, args)
-        line = LineConfig.model_validate(data.get("line") or {})
+        line = validate_section(LineConfig, data, "line", e.label)
         out[e.label] = expected_ceiling(line, args.val_hours * 3600.0).limit_per_hour
     return out
 
