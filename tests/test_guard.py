@@ -365,6 +365,30 @@ def test_a_best_model_other_than_the_final_one_is_calibrated_on_its_own(
     assert calls == ["heuristic", "heuristic"]  # final, then best
 
 
+def test_held_out_episodes_are_played_only_on_a_line_that_draws_from_its_seed(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from gantry_sb3.learning import guard_calibration
+    from gantry_sb3.learning.trainer import VALIDATION_SEED
+
+    cfg, run = _guarded_run(tmp_path)
+    confirms: list[Any] = []
+    real = guard_calibration.calibrate
+    monkeypatch.setattr(
+        guard_calibration,
+        "calibrate",
+        lambda *a, **k: confirms.append(k.get("confirm")) or real(*a, **k),
+    )
+    guard_calibration.guard_run(cfg, run, "heuristic", VALIDATION_SEED)
+    # exp2-restricted: every seed gives the same episode, so held-out ones would repeat them
+    assert not cfg.line.seeded and confirms and all(c is None for c in confirms)
+    confirms.clear()
+    line = cfg.line.model_copy(update={"processing_spread": 2.0})
+    seeded = cfg.model_copy(update={"line": line})
+    guard_calibration.guard_run(seeded, run, "heuristic", VALIDATION_SEED)
+    assert seeded.line.seeded and confirms and all(callable(c) for c in confirms)
+
+
 @pytest.mark.skipif(not can_fork(), reason="parallel calibration needs the fork start method")
 def test_calibration_played_in_forked_workers_gives_one_process_results(tmp_path: Path) -> None:
     from gantry_sb3.learning.evaluation import better_rule

@@ -39,7 +39,7 @@ from gantry_sb3.sim import (
     make_line,
     run_episode,
 )
-from gantry_sb3.sim.backend import FIRST_REQUEST
+from gantry_sb3.sim.backend import FIRST_REQUEST, LineStats
 from gantry_sb3.sim.line import EMPTY, FAILED, FINISHED, PROCESSING
 
 CI, A, B, C, D, E, F, OUT = range(8)  # stations of the default 3x2 line
@@ -1135,3 +1135,50 @@ def test_valid_configs() -> None:
     assert cfg.station_names[-2:] == ["Station_I", "Conveyor_Out"]
     assert cfg.station_steps == [-1, 0, 1, 1, 2, 2, 2, 3, 4, 4, -1]
     assert math.isclose(sum(cfg.segment_times), 1.5 + 2.0 + 4 * 1.75 + 4 * 1.25)
+
+
+def _fifo_episode(cfg: LineConfig, seed: int) -> tuple[LineStats, list[int]]:
+    """What a 2-hour FIFO episode did, down to each delivery's time and each product's arrivals."""
+    stats = run_episode(make_line(cfg, seed), FifoController(), 7200.0)
+    return stats, stats.arrived_by_product
+
+
+def _known_lines() -> list[tuple[str, LineConfig]]:
+    from gantry_sb3.config.files import preset_names
+    from gantry_sb3.sim.generator import generate_line
+
+    lines = [(name, load_line_config(name)) for name in preset_names()]
+    return lines + [(f"generated-{seed}", generate_line(seed)) for seed in range(12)]
+
+
+@pytest.mark.parametrize(
+    ("name", "cfg"), _known_lines(), ids=lambda x: x if isinstance(x, str) else ""
+)
+def test_a_line_that_draws_nothing_from_its_seed_plays_the_same_episode_on_every_seed(
+    name: str, cfg: LineConfig
+) -> None:
+    # The rule guard skips its held-out episodes on such lines (LineConfig.seeded)
+    runs = [_fifo_episode(cfg, seed) for seed in (0, 1, 2)]
+    if cfg.seeded:
+        assert runs[0] != runs[1] or runs[0] != runs[2]
+    else:
+        assert runs[0] == runs[1] == runs[2]
+
+
+@pytest.mark.parametrize(
+    "change",
+    [
+        {"arrival_interval": (8.0, 16.0)},
+        {"processing_spread": 5.0},
+        {"failures": {"enabled": True, "mtbf": 120.0}},
+        {"products": [{"name": "P1"}, {"name": "P2", "processing_times": 40.0}]},
+    ],
+    ids=["arrivals", "processing", "failures", "product mix"],
+)
+def test_each_source_of_randomness_makes_the_line_seeded(change: dict) -> None:
+    assert not LineConfig().seeded
+    cfg = LineConfig(**change)
+    assert cfg.seeded
+    assert _fifo_episode(cfg, 0) != _fifo_episode(cfg, 1)
+    cyclic = LineConfig(**change, product_sequence=["P1", "P2"]) if "products" in change else None
+    assert cyclic is None or not cyclic.seeded  # a cyclic release draws nothing

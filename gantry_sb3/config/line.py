@@ -318,6 +318,17 @@ class LineConfig(_Strict):
         return [index[name] for name in self.product_sequence]
 
     @property
+    def seeded(self) -> bool:
+        """Whether an episode draws anything from its seed: stochastic arrivals or processing,
+        failures, or a seeded product mix. If not, every seed gives the same episode."""
+        return (
+            isinstance(self.arrival_interval, tuple)
+            or self.processing_spread > 0
+            or self.failures.enabled
+            or (len(self.products) > 1 and self.product_sequence is None)
+        )
+
+    @property
     def product_accepts(self) -> list[list[bool]]:
         """``[p][s]``: whether station s takes product p (the conveyors take every product)."""
         names = self.station_names

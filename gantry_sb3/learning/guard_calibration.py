@@ -232,9 +232,10 @@ def guard_run(cfg: Any, run_dir: Any, rule: str, seed: int) -> dict[str, GuardCh
     was tried goes to the run's ``guard.json``.
 
     The calibration plays ``4 × training.validation_episodes`` episodes of
-    ``training.guard_minutes`` from ``seed``, and the confirmation as many from the next seed. A best model that is the final one (the same
-    parameters, as when the last validation was the best) takes the final model's guard
-    without playing again.
+    ``training.guard_minutes`` from ``seed``, and the confirmation as many from the next seed
+    (on a line whose episodes draw from their seed, ``LineConfig.seeded``). A best model that
+    is the final one (the same parameters, as when the last validation was the best) takes the
+    final model's guard without playing again.
 
     :param cfg: the run's :class:`~gantry_sb3.config.run.RunConfig`
     :param run_dir: its :class:`~gantry_sb3.learning.rundir.RunDirectory`
@@ -276,7 +277,10 @@ def guard_run(cfg: Any, run_dir: Any, rule: str, seed: int) -> dict[str, GuardCh
             def validate(models: list[Any] = models, start: int = seed) -> list[float]:
                 return play_calibration(models, cfg, episodes, hours, start, jobs)
 
-            confirm = functools.partial(validate, models, seed + episodes)
+            # Where every seed gives the same episode, held-out ones would only repeat these
+            confirm = (
+                functools.partial(validate, models, seed + episodes) if cfg.line.seeded else None
+            )
             choices[which] = calibrate(models, offsets, rule, validate, confirm=confirm)
         save_models_atomic(saves)
     text = json.dumps({k: c.as_dict() for k, c in choices.items()}, indent=2) + "\n"
