@@ -148,13 +148,14 @@ def guarded(r: dict[str, Any], args: argparse.Namespace) -> dict[str, Any]:
     run = Path(r["run"])
     out = run.with_name(run.name + "-guarded")
     cache = out / "guarded.json"
-    if not cache.is_file() or _before_confirmation(json.loads(cache.read_text())["guard"]):
+    evals: dict[str, Any] | None = json.loads(cache.read_text()) if cache.is_file() else None
+    if evals is None or _before_confirmation(evals["guard"]):
         shutil.rmtree(out, ignore_errors=True)
         shutil.copytree(run, out, ignore=shutil.ignore_patterns("checkpoint", "tensorboard"))
         g = subprocess.run(suite.cli("guard", str(out)), capture_output=True, text=True)
         if g.returncode != 0:
             return {**r, "error": f"guard failed: {g.stderr.strip()}"}
-        evals: dict[str, Any] = {"guard": json.loads((out / "guard.json").read_text())}
+        evals = {"guard": json.loads((out / "guard.json").read_text())}
         for which in ("best", "final"):
             ev = subprocess.run(
                 suite.cli("evaluate", str(out), "--model", which, "--episodes", str(args.val_episodes), "--hours", str(args.val_hours), "--json"),
@@ -164,7 +165,6 @@ def guarded(r: dict[str, Any], args: argparse.Namespace) -> dict[str, Any]:
                 return {**r, "error": f"evaluate guarded {which} failed: {ev.stderr.strip()}"}
             evals[which] = json.loads(ev.stdout)
         cache.write_text(json.dumps(evals, indent=1))
-    evals = json.loads(cache.read_text())
     return {**r, **evals, "run": r["run"]}
 
 

@@ -318,6 +318,11 @@ class LineConfig(_Strict):
         return [index[name] for name in self.product_sequence]
 
     @property
+    def product_mix(self) -> bool:
+        """Whether products are released as a seeded mix: several, and no product_sequence."""
+        return len(self.products) > 1 and self.product_sequence is None
+
+    @property
     def seeded(self) -> bool:
         """Whether an episode draws anything from its seed: stochastic arrivals or processing,
         failures, or a seeded product mix. If not, every seed gives the same episode."""
@@ -325,7 +330,7 @@ class LineConfig(_Strict):
             isinstance(self.arrival_interval, tuple)
             or self.processing_spread > 0
             or self.failures.enabled
-            or (len(self.products) > 1 and self.product_sequence is None)
+            or self.product_mix
         )
 
     @property

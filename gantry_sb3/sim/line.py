@@ -217,7 +217,7 @@ class Line:
         self._cycle = cfg.product_cycle
         shares = cfg.product_shares or [1.0]
         self._share_cum = [sum(shares[: j + 1]) for j in range(len(shares) - 1)]
-        self._mixed = self._products and self._cycle is None and layout.n_products > 1
+        self._mixed = cfg.product_mix
         self._seed = seed
         # An observer of the episode's events (gantry_sb3.sim.trace); None costs one test per hook.
         self.trace: LineTracer | None = None

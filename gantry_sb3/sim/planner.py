@@ -155,12 +155,7 @@ class RolloutPlanner:
             rate = throughput_bound(cfg, 3600.0).long_run_per_hour
             cycle = 3600.0 / rate if 0 < rate < math.inf else 60.0
             self.stall_seconds = max(60.0, 5.0 * cycle)
-        self._stochastic = (
-            isinstance(cfg.arrival_interval, tuple)
-            or cfg.processing_spread > 0
-            or cfg.failures.enabled
-            or (len(cfg.products) > 1 and cfg.product_sequence is None)  # a seeded mix
-        )
+        self._stochastic = cfg.seeded
 
     def decide(self, line: Line, loader: int) -> int:
         # The base policy decides on every request, so its bookkeeping (reservations) follows
