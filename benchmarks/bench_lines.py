@@ -124,7 +124,12 @@ def rule_on_validation(run: Path) -> float:
     t = cfg.training
     return max(
         run_episodes(
-            cfg.line, rule(), t.validation_episodes, t.validation_minutes / 60.0, VALIDATION_SEED
+            cfg.line,
+            rule(),
+            t.validation_episodes,
+            t.validation_minutes / 60.0,
+            VALIDATION_SEED,
+            deterministic=True,
         ).throughput_per_hour.mean
         for rule in GUIDE_RULES.values()
     )

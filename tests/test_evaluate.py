@@ -280,3 +280,54 @@ def test_evaluate_with_the_planner_as_a_baseline(runs: dict[str, Path]) -> None:
     assert 0 <= d["rollout_throughput_per_hour"]["max"] <= bound
     for name in ("learned", "fifo", "heuristic", "rollout"):
         assert 0 <= d["percent_of_bound"][name] <= 100
+
+
+class CountingController:
+    """A controller that counts its decisions (to tell how many episodes were played)."""
+
+    def __init__(self, inner: Any) -> None:
+        self.inner, self.decisions = inner, 0
+
+    def reset(self, line: Any) -> None:
+        self.inner.reset(line)
+
+    def decide(self, line: Any, loader: int) -> int:
+        self.decisions += 1
+        return self.inner.decide(line, loader)
+
+
+def _played(cfg: LineConfig, controller: Any, deterministic: bool) -> tuple[Any, int]:
+    counting = CountingController(controller)
+    ev = run_episodes(cfg, counting, 3, 0.5, 7, deterministic=deterministic)
+    return ev, counting.decisions
+
+
+@pytest.mark.parametrize("name", ["exp2-restricted", "three-loaders-4x2", "exp1-all-stations"])
+@pytest.mark.parametrize("rule", [FifoController, HeuristicController, "model"])
+def test_a_deterministic_controller_plays_an_unseeded_line_once_for_every_episode(
+    runs: dict[str, Path], name: str, rule: Any
+) -> None:
+    from gantry_sb3.learning.models import load_model
+
+    cfg = load_line_config(name)
+    assert not cfg.seeded
+    if rule == "model":  # the trained exp2 models on their line; FIFO for other loaders
+        if name != "exp2-restricted":
+            pytest.skip("the trained models are exp2-restricted's")
+        run = RunDirectory(runs["threaded"])
+        models = [load_model("dqn", run.model_path(i, "final")) for i in range(2)]
+        make = lambda: PerLoader([ModelCoPlayer(m, i) for i, m in enumerate(models)])  # noqa: E731
+    else:
+        make = rule
+    full, full_decisions = _played(cfg, make(), deterministic=False)
+    once, once_decisions = _played(cfg, make(), deterministic=True)
+    assert once_decisions * 3 == full_decisions > 0
+    assert [e.deliveries for e in once.episodes] == [e.deliveries for e in full.episodes]
+    assert once.as_dict() == full.as_dict()
+
+
+def test_a_deterministic_controller_plays_every_episode_of_a_seeded_line() -> None:
+    cfg = load_line_config("exp5-failures-restricted")
+    assert cfg.seeded
+    ev, _ = _played(cfg, FifoController(), deterministic=True)
+    assert len({tuple(e.deliveries) for e in ev.episodes}) == 3

@@ -399,6 +399,8 @@ def test_calibration_played_in_forked_workers_gives_one_process_results(tmp_path
     cfg, run = _guarded_run(tmp_path)
     models = [load_model("dqn", run.model_path(i, "final")) for i in range(cfg.n_agents)]
     offsets = advice_offsets(cfg.line, cfg.env, False, "heuristic")
+    # Episodes that differ by seed (else one is played for all, test below)
+    cfg = cfg.model_copy(update={"line": cfg.line.model_copy(update={"processing_spread": 2.0})})
     seen = []
     for jobs in (1, 2, 3):
         for model, offset in zip(models, offsets, strict=True):
@@ -410,6 +412,32 @@ def test_calibration_played_in_forked_workers_gives_one_process_results(tmp_path
     assert seen[1] == seen[0] and seen[2] == seen[0]
     one = better_rule(cfg.line, 3, 0.2, VALIDATION_SEED)
     assert better_rule(cfg.line, 3, 0.2, VALIDATION_SEED, jobs=2) == one
+
+
+def test_on_an_unseeded_line_one_calibration_episode_counts_for_all(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from gantry_sb3.learning import evaluation
+    from gantry_sb3.learning.guard_calibration import play_calibration
+    from gantry_sb3.learning.models import load_model
+    from gantry_sb3.learning.trainer import VALIDATION_SEED
+
+    cfg, run = _guarded_run(tmp_path)
+    assert not cfg.line.seeded
+    models = [load_model("dqn", run.model_path(i, "final")) for i in range(cfg.n_agents)]
+    offsets = advice_offsets(cfg.line, cfg.env, False, "heuristic")
+
+    def played(jobs: int) -> tuple[list[float], list[tuple[int, int, Any]]]:
+        for model, offset in zip(models, offsets, strict=True):
+            model.rule_guard = RuleGuard(offset, 0.0, leads=[])  # q0: records its leads
+        scores = play_calibration(models, cfg, 4, 0.2, VALIDATION_SEED, jobs=jobs)
+        return scores, [(g.advised, g.deviations, g.leads) for g in (m.rule_guard for m in models)]
+
+    once = played(jobs=2)
+    monkeypatch.setattr(evaluation, "episodes_to_play", lambda line, episodes: episodes)
+    every = played(jobs=1)  # each of the 4 episodes played
+    assert len(once[0]) == 4 and once[1][0][0] > 0
+    assert once == every
 
 
 def test_the_summary_says_what_the_held_out_episodes_gave() -> None:

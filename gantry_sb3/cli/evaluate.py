@@ -117,8 +117,8 @@ def evaluate_command(
     learned = evaluate_agents(models, cfg.line, cfg.env, sarl, **kw)
     if trace is not None:
         _trace_models(trace, models, paths, cfg, sarl, hours, seed, line_source)
-    fifo = run_episodes(cfg.line, FifoController(), **kw)
-    heuristic = run_episodes(cfg.line, HeuristicController(), **kw)
+    fifo = run_episodes(cfg.line, FifoController(), deterministic=True, **kw)
+    heuristic = run_episodes(cfg.line, HeuristicController(), deterministic=True, **kw)
     random = run_episodes(cfg.line, MaskedRandom(cfg.env, seed), **kw)
     planner = None
     if rollout:

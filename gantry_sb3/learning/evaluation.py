@@ -58,14 +58,32 @@ class Evaluation:
         }
 
 
+def episodes_to_play(line_config: LineConfig, episodes: int) -> int:
+    """How many of ``episodes`` a deterministic controller must play: one on a line that draws
+    nothing from its seed (``LineConfig.seeded`` false), where every episode is the first."""
+    return episodes if line_config.seeded else min(episodes, 1)
+
+
 def run_episodes(
-    line_config: LineConfig, controller: Controller, episodes: int, hours: float, seed: int
+    line_config: LineConfig,
+    controller: Controller,
+    episodes: int,
+    hours: float,
+    seed: int,
+    deterministic: bool = False,
 ) -> Evaluation:
+    """Play ``episodes`` on seeds ``seed, seed+1, ...``.
+
+    :param deterministic: the controller decides alike in alike states (greedy models, the
+        rules), so on an unseeded line the first episode is played once and counted for all
+    """
     line = make_line(line_config, seed)
+    played = episodes_to_play(line_config, episodes) if deterministic else episodes
     results = []
-    for ep in range(episodes):
+    for ep in range(played):
         line.reset(seed + ep)
         results.append(run_episode(line, controller, until=hours * 3600.0))
+    results += results[-1:] * (episodes - played)
     n = line.n_loaders
     total_h = sum(r.sim_time for r in results) / 3600.0
     return Evaluation(
@@ -92,7 +110,8 @@ def better_rule(
 
     def mean(name: str) -> float:
         rule = GUIDE_RULES[name]()
-        return run_episodes(line_config, rule, episodes, hours, seed).throughput_per_hour.mean
+        ev = run_episodes(line_config, rule, episodes, hours, seed, deterministic=True)
+        return ev.throughput_per_hour.mean
 
     names = list(GUIDE_RULES)
     means = fork_map(mean, names, jobs) if jobs > 1 and can_fork() else [mean(n) for n in names]
@@ -111,7 +130,7 @@ def evaluate_models(
 ) -> Evaluation:
     """Greedy, masked play of one model per loader."""
     players = [ModelCoPlayer(m, i, env_config, deterministic=True) for i, m in enumerate(models)]
-    return run_episodes(line_config, PerLoader(players), episodes, hours, seed)
+    return run_episodes(line_config, PerLoader(players), episodes, hours, seed, deterministic=True)
 
 
 def zip_algo(path: Path) -> str:
@@ -195,5 +214,6 @@ def evaluate_agents(
     models: Sequence[Any], line_config: LineConfig, env_config: EnvConfig, sarl: bool, **kw: Any
 ) -> Evaluation:
     if sarl:
-        return run_episodes(line_config, GlobalModelController(models[0], env_config), **kw)
+        controller = GlobalModelController(models[0], env_config)
+        return run_episodes(line_config, controller, deterministic=True, **kw)
     return evaluate_models(models, line_config, env_config, **kw)

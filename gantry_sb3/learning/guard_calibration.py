@@ -174,12 +174,14 @@ def play_calibration(
 ) -> list[float]:
     """The throughput of each calibration episode, the models playing greedy with their guards.
 
+    On a line that draws nothing from its seed the first episode is played once and counted
+    for every one (the models are greedy, so each episode repeats it).
     With ``jobs`` > 1 (and fork available) the episodes are split into consecutive runs played
     in forked workers; each episode depends on its seed alone, so the throughputs are those of
     one process, and the workers' guard counters (and leads, while recorded) are added to the
     models' guards as if played here.
     """
-    from gantry_sb3.learning.evaluation import evaluate_agents
+    from gantry_sb3.learning.evaluation import episodes_to_play, evaluate_agents
 
     guards = [m.rule_guard for m in models if m.rule_guard is not None]
 
@@ -203,6 +205,16 @@ def play_calibration(
         ]
         return [e.throughput_per_hour for e in result.episodes], added
 
+    played = episodes_to_play(cfg.line, episodes)
+    if played < episodes:
+        # Every episode is the first: count its throughput, counters and leads for each of them
+        scores, added = play((0, played))
+        for g, (advised, deviations, leads) in zip(guards, added, strict=True):
+            g.advised += advised * (episodes - played)
+            g.deviations += deviations * (episodes - played)
+            if g.leads is not None:
+                g.leads.extend(leads * (episodes - played))
+        return scores * episodes
     jobs = min(jobs, episodes)
     if jobs <= 1 or not can_fork():
         return play((0, episodes))[0]
