@@ -302,8 +302,17 @@ def _played(cfg: LineConfig, controller: Any, deterministic: bool) -> tuple[Any,
     return ev, counting.decisions
 
 
-@pytest.mark.parametrize("name", ["exp2-restricted", "three-loaders-4x2", "exp1-all-stations"])
-@pytest.mark.parametrize("rule", [FifoController, HeuristicController, "model"])
+@pytest.mark.parametrize(
+    ("name", "rule"),
+    [
+        *[
+            (name, rule)
+            for name in ("exp2-restricted", "three-loaders-4x2", "exp1-all-stations")
+            for rule in (FifoController, HeuristicController)
+        ],
+        ("exp2-restricted", "model"),  # the models trained on it
+    ],
+)
 def test_a_deterministic_controller_plays_an_unseeded_line_once_for_every_episode(
     runs: dict[str, Path], name: str, rule: Any
 ) -> None:
@@ -311,9 +320,7 @@ def test_a_deterministic_controller_plays_an_unseeded_line_once_for_every_episod
 
     cfg = load_line_config(name)
     assert not cfg.seeded
-    if rule == "model":  # the trained exp2 models on their line; FIFO for other loaders
-        if name != "exp2-restricted":
-            pytest.skip("the trained models are exp2-restricted's")
+    if rule == "model":
         run = RunDirectory(runs["threaded"])
         models = [load_model("dqn", run.model_path(i, "final")) for i in range(2)]
         make = lambda: PerLoader([ModelCoPlayer(m, i) for i, m in enumerate(models)])  # noqa: E731
