@@ -205,15 +205,19 @@ def play_calibration(
         ]
         return [e.throughput_per_hour for e in result.episodes], added
 
+    def count(added: list[tuple[int, int, list[float]]], times: int) -> None:
+        """Add what a run added to each guard's counters (and leads), ``times`` over."""
+        for g, (advised, deviations, leads) in zip(guards, added, strict=True):
+            g.advised += advised * times
+            g.deviations += deviations * times
+            if g.leads is not None:
+                g.leads.extend(leads * times)
+
     played = episodes_to_play(cfg.line, episodes)
     if played < episodes:
         # Every episode is the first: count its throughput, counters and leads for each of them
         scores, added = play((0, played))
-        for g, (advised, deviations, leads) in zip(guards, added, strict=True):
-            g.advised += advised * (episodes - played)
-            g.deviations += deviations * (episodes - played)
-            if g.leads is not None:
-                g.leads.extend(leads * (episodes - played))
+        count(added, episodes - played)
         return scores * episodes
     jobs = min(jobs, episodes)
     if jobs <= 1 or not can_fork():
@@ -223,11 +227,7 @@ def play_calibration(
     throughputs: list[float] = []
     for scores, added in fork_map(play, parts, jobs):
         throughputs.extend(scores)
-        for g, (advised, deviations, leads) in zip(guards, added, strict=True):
-            g.advised += advised
-            g.deviations += deviations
-            if g.leads is not None:
-                g.leads.extend(leads)
+        count(added, 1)
     return throughputs
 
 
