@@ -134,16 +134,51 @@ def estimated_cost(e: Entry, args: argparse.Namespace) -> float:
     return episodes * minutes * (4.0 if ppo else 1.0)  # MaskablePPO ran ~4x slower per episode
 
 
+# The restrictions a config without its own list trained with before rule 12 became a default
+# (2026-12-21): results stored without "restrictions" were trained under them.
+RESTRICTIONS_BEFORE_RULE_12 = [*range(1, 12), 13]
+
+
+def _split_restrictions(data: dict[str, Any]) -> tuple[dict[str, Any], list[int] | None]:
+    """``data`` without its env's list of restrictions, and that list (None if it has none)."""
+    env = dict(data.get("env") or {})
+    restrictions = dict(env.get("restrictions") or {})
+    own = restrictions.pop("enabled", None)
+    if own is None:
+        return data, None
+    env["restrictions"] = restrictions
+    if not restrictions:
+        del env["restrictions"]
+    return {**data, "env": env}, sorted(set(own))
+
+
 def settings(e: Entry, args: argparse.Namespace, seed: int) -> dict[str, Any]:
-    """What a cached result must match to be reused."""
+    """What a cached result must match to be reused. The restrictions trained with are kept
+    apart, resolved (the config's own list, else the default): a changed default is then not
+    taken for the one a cached run trained with, and a preset that now pins the list it used
+    to take by default keeps its cached runs."""
+    from gantry_sb3.config.env import RestrictionConfig
+
     data, budget = entry_config(e, args)
+    config, own = _split_restrictions(data)
     return {
-        "config": data,
+        "config": config,
+        "restrictions": own if own is not None else list(RestrictionConfig().enabled),
         "seed": seed,
         "budget": round(budget, 6),
         "val_episodes": args.val_episodes,
         "val_hours": args.val_hours,
     }
+
+
+def stored_settings(stored: dict[str, Any]) -> dict[str, Any]:
+    """A cached result's settings in today's form; one stored before they held the resolved
+    restrictions trained with its config's own list, or with the default of then."""
+    kept = dict(stored.get("settings") or {})
+    if "restrictions" not in kept and "config" in kept:
+        kept["config"], own = _split_restrictions(kept["config"])
+        kept["restrictions"] = own if own is not None else RESTRICTIONS_BEFORE_RULE_12
+    return kept
 
 
 def result_path(e: Entry, args: argparse.Namespace, seed: int) -> Path:
@@ -155,7 +190,7 @@ def cached_result(e: Entry, args: argparse.Namespace, seed: int) -> dict[str, An
     if args.fresh or not path.is_file():
         return None
     stored = json.loads(path.read_text())
-    if stored.get("settings") != json.loads(json.dumps(settings(e, args, seed))):
+    if stored_settings(stored) != json.loads(json.dumps(settings(e, args, seed))):
         return None
     stored["entry"], stored["reused"] = e, True
     return stored

@@ -89,6 +89,45 @@ def test_cached_result_is_reused_only_with_the_same_settings(tmp_path: Path) -> 
     assert suite.cached_result(ppo, args, 0) is None
 
 
+def test_cached_result_knows_the_restrictions_it_trained_with(tmp_path: Path) -> None:
+    """A result stored before the settings held the resolved restrictions trained with the
+    default of then (rules 1-11 and 13): reused where the config pins that list now, not where
+    it takes today's default (1-13)."""
+    args = _args(tmp_path)
+
+    def store_as_before(e: Any, config: dict[str, Any] | None = None) -> None:
+        """As the suite stored results then: the entry's config as it was, no restrictions."""
+        settings = {k: v for k, v in suite.settings(e, args, 0).items() if k != "restrictions"}
+        config = config if config is not None else suite.entry_config(e, args)[0]
+        data = {**_result(150.0), "settings": {**settings, "config": config}}
+        suite.result_path(e, args, 0).write_text(json.dumps(data))
+
+    line = tmp_path / "own-line.yaml"
+    line.write_text("line: {steps: 3, machines_per_step: 2}\n")
+    own = suite.Entry("own line", str(line), "study")
+    store_as_before(own)
+    assert suite.settings(own, args, 0)["restrictions"] == list(range(1, 14))
+    assert suite.cached_result(own, args, 0) is None  # trained without rule 12, now a default
+    # The same run, its list given as an override, is the one it trained with.
+    before = suite.Entry(
+        "own line, rules of then",
+        str(line),
+        "study",
+        {"env": {"restrictions": {"enabled": suite.RESTRICTIONS_BEFORE_RULE_12}}},
+    )
+    store_as_before(before)
+    assert suite.cached_result(before, args, 0) is not None
+    # exp1-all-stations now pins the list it used to take by default: its results still hold.
+    exp1 = next(x for x in suite.ENTRIES if x.preset == "exp1-all-stations" and not x.overrides)
+    config, pinned = suite._split_restrictions(suite.entry_config(exp1, args)[0])
+    assert pinned == suite.RESTRICTIONS_BEFORE_RULE_12
+    store_as_before(exp1, config)  # the preset as it was, without the pin
+    assert suite.cached_result(exp1, args, 0) is not None
+    # Stored with today's settings, a list is compared as resolved.
+    _store(own, args, 0, _result(151.0))
+    assert suite.cached_result(own, args, 0)["best"]["throughput_per_hour"]["mean"] == 151
+
+
 def test_budget_cap_and_longest_first(tmp_path: Path) -> None:
     args = _args(tmp_path)
     sarl = next(x for x in suite.ENTRIES if x.preset == "sarl-2-loaders")

@@ -317,11 +317,17 @@ def test_each_restriction(
         assert off_rules.mask.all() and off_rules.violations(a) == []
 
 
-def test_rule_12_is_off_by_default_and_delivery_is_allowed() -> None:
+def test_rule_12_is_on_by_default_and_delivery_is_allowed() -> None:
+    # Loader 1 (Conveyor_In..Station_D) at D's finished workpiece: its next step (E, F) is
+    # outside the area, so loading it would hold the gripper full for good.
     line = staged(X2, pos=[D, F], machines={D: FINISHED})
     rules = ActionRules(line, 0)
     rules.update()
-    assert rules.mask[rules.actions.load]  # rule 12 is off: loader 1 may take it (and be stuck)
+    assert not rules.mask[rules.actions.load] and not rules.explore[rules.actions.load]
+    assert rules.violations(rules.actions.load) == [Restriction.LOAD_NEXT_STEP_OUTSIDE_AREA]
+    study = ActionRules(line, 0, RestrictionConfig(enabled=(*range(1, 12), 13)))
+    study.update()
+    assert study.mask[study.actions.load]  # the study's all-stations list: it may (and is stuck)
     line = staged(X2, pos=[A, CO], gripper=[-1, 3])
     rules = ActionRules(line, 1, ALL_RULES)
     rules.update()
@@ -368,7 +374,7 @@ def test_wait_is_kept_when_nothing_else_is_allowed() -> None:
 def test_env_config() -> None:
     cfg = EnvConfig()
     assert (cfg.episode_minutes, cfg.observation, cfg.penalty) == (20.0, "local", 100.0)
-    assert cfg.restrictions.enabled == (*range(1, 12), 13) and cfg.rewards.deliver == 5.0
+    assert cfg.restrictions.enabled == tuple(range(1, 14)) and cfg.rewards.deliver == 5.0
     with pytest.raises(ValueError):
         EnvConfig(episode_minute=5)  # type: ignore[call-arg]
     with pytest.raises(ValueError):
@@ -382,12 +388,27 @@ def test_env_config() -> None:
 
 
 def test_restriction_config_validation() -> None:
-    assert RestrictionConfig().enabled == (*range(1, 12), 13)
+    assert RestrictionConfig().enabled == tuple(range(1, 14))
     assert RestrictionConfig(enabled=[12, 3, 3]).enabled == (3, 12)
     with pytest.raises(ValueError, match="unknown restriction"):
         RestrictionConfig(enabled=(14,))
     with pytest.raises(ValueError):
         RestrictionConfig(bogus=1)  # type: ignore[call-arg]
+
+
+def test_study_all_stations_presets_pin_the_rules_they_were_measured_with() -> None:
+    # Rule 12 became a default after their figures (docs/results.md); the others take it.
+    pinned = {
+        "exp1-all-stations",
+        "exp5-failures-all-stations",
+        "exp5-failures-sarl",
+        "sarl-2-loaders",
+        "exp6-five-steps",
+        "exp6-five-steps-slowed",
+    }
+    for name in preset_names():
+        enabled = EnvConfig(**(load_preset(name).get("env") or {})).restrictions.enabled
+        assert enabled == ((*range(1, 12), 13) if name in pinned else tuple(range(1, 14))), name
 
 
 PRESETS = preset_names()

@@ -2,8 +2,8 @@
 
 Each rule is evaluated on the loader's *local view* (its own position and gripper, its work
 area's stations, its neighbours' positions) and can be switched on or off
-(``RestrictionConfig.enabled``; rules 1-11 and 13 by default, 12 off; the study's list is
-1-12):
+(``RestrictionConfig.enabled``; all 13 by default; the study's list is 1-11, with 12 added
+for its restricted work areas, and the presets of its all-stations experiments pin 1-11 and 13):
 
    1 load when the gripper is full
    2 load from an empty station (an empty machine, or Conveyor_In with nothing queued)
@@ -22,7 +22,9 @@ area's stations, its neighbours' positions) and can be switched on or off
   11 drive to a station behind a neighbouring loader (loader 2 at Station_C bars loader 1
      from D, E, F): the neighbour would block the drive
   12 load a workpiece whose next step lies outside the work area (the loader could never
-     unload it)
+     unload it: its gripper stays full for the rest of the episode, and a neighbour that
+     needs the loader to make way may stall with it, as learned policies did on the
+     all-stations line without this rule)
   13 (ours, not in the study) drive towards a neighbour that is blocked by this loader: a
      head-on drive the line's deadlock rule always cuts short, so it can never succeed. A
      greedy policy that keeps choosing it holds both loaders forever (seen on the

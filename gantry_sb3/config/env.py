@@ -35,7 +35,11 @@ class Restriction(IntEnum):
     DRIVE_INTO_BLOCKED_NEIGHBOUR = 13
 
 
-DEFAULT_RESTRICTIONS: tuple[int, ...] = (*range(1, 12), 13)
+# Every rule. Rule 12 bars a load the loader could never unload (its gripper would stay full for
+# the rest of the episode: learned policies that did so stalled the line, docs/results-lines.md,
+# 2026-12-21 sixth); the study added it with its restricted work areas, and the presets of its
+# all-stations experiments pin the study's list without it.
+DEFAULT_RESTRICTIONS: tuple[int, ...] = tuple(range(1, 14))
 
 
 class RestrictionConfig(BaseModel):

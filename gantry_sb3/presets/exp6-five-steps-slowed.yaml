@@ -7,6 +7,9 @@ line:
     - {area: [Station_E, Conveyor_Out]}
 env:
   episode_minutes: 30
+  # The rules its figures were measured with (docs/results.md): the study's 1-11 and our 13;
+  # the study does not say whether its exp. 6 used rule 12 (on by default)
+  restrictions: {enabled: [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 13]}
 agent:
   epsilon_decay: 0.9977
 training:

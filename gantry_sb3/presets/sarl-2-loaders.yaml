@@ -7,6 +7,9 @@ line:
     - {area: [Station_A, Conveyor_Out]}
 env:
   episode_minutes: 20
+  # The study's rules (1-11) and our 13; rule 12, on by default, came with the study's
+  # restricted work areas
+  restrictions: {enabled: [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 13]}
 agent:
   epsilon_decay: 0.99977
   duration_discount: false
