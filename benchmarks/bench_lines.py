@@ -153,7 +153,8 @@ def guarded(r: dict[str, Any], args: argparse.Namespace) -> dict[str, Any]:
     run = Path(r["run"])
     out = run.with_name(run.name + "-guarded")
     cache = out / "guarded.json"
-    evals: dict[str, Any] | None = json.loads(cache.read_text()) if cache.is_file() else None
+    fresh = cache.is_file() and not _trained_since(run, cache)
+    evals: dict[str, Any] | None = json.loads(cache.read_text()) if fresh else None
     if evals is None or _before_confirmation(evals["guard"]):
         shutil.rmtree(out, ignore_errors=True)
         shutil.copytree(run, out, ignore=shutil.ignore_patterns("checkpoint", "tensorboard"))
@@ -171,6 +172,13 @@ def guarded(r: dict[str, Any], args: argparse.Namespace) -> dict[str, Any]:
             evals[which] = json.loads(ev.stdout)
         cache.write_text(json.dumps(evals, indent=1))
     return {**r, **evals, "run": r["run"]}
+
+
+def _trained_since(run: Path, cache: Path) -> bool:
+    """Whether a model of ``run`` was saved after ``cache`` was written: the run was trained
+    again (same name, other settings) and its guarded copy is of the models before."""
+    written = cache.stat().st_mtime
+    return any(z.stat().st_mtime > written for z in run.glob("agent_*/*.zip"))
 
 
 def _before_confirmation(guard: dict[str, Any]) -> bool:

@@ -165,3 +165,46 @@ def test_episodes_to_95(tmp_path: Path) -> None:
     assert suite.episodes_to_95(metrics) == (12.0, 24.0)
     metrics.write_text("episode,throughput_per_hour,wall_seconds\n1,0,1.0\n")
     assert all(math.isnan(v) for v in suite.episodes_to_95(metrics))
+
+
+def _load_bench_lines() -> Any:
+    spec = importlib.util.spec_from_file_location(
+        "bench_lines", ROOT / "benchmarks" / "bench_lines.py"
+    )
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_guarded_copy_of_a_run_trained_again_is_not_reused(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import os
+    import subprocess
+
+    bench_lines = _load_bench_lines()
+    run = tmp_path / "line-s0"
+    (run / "agent_0").mkdir(parents=True)
+    model = run / "agent_0" / "best.zip"
+    model.write_bytes(b"first")
+    out = tmp_path / "line-s0-guarded"
+    out.mkdir()
+    rule = {"rule": "fifo", "quantile": None, "thresholds": [None], "tried": {}}
+    cached = {"guard": {"best": rule, "final": rule}, "best": _evaluation(150.0)}
+    (out / "guarded.json").write_text(json.dumps(cached))
+    calls: list[list[str]] = []
+
+    def no_guard(cmd: list[str], **kw: Any) -> subprocess.CompletedProcess[str]:
+        calls.append(cmd)
+        return subprocess.CompletedProcess(cmd, 1, "", "not here")
+
+    monkeypatch.setattr(bench_lines.subprocess, "run", no_guard)
+    args = _args(tmp_path, val_episodes=50)
+    written = (out / "guarded.json").stat().st_mtime
+    os.utime(model, (written - 10, written - 10))  # trained before the guard
+    hit = bench_lines.guarded({"run": str(run)}, args)
+    assert calls == [] and hit["best"]["throughput_per_hour"]["mean"] == 150.0
+    os.utime(model, (written + 10, written + 10))  # trained again since
+    again = bench_lines.guarded({"run": str(run)}, args)
+    assert "guard" in calls[0] and again["error"] == "guard failed: not here"
