@@ -611,6 +611,37 @@ def test_sb3_schedules_are_step_based() -> None:
     assert model.exploration_rate == pytest.approx(0.05)
 
 
+def test_learning_rate_falls_over_training_episodes() -> None:
+    # 10-step episodes, training from step 100: 100 episodes of training in 1_100 steps
+    model = masked_dqn(
+        RandomMaskEnv(episode_length=(10, 10), terminate=False),
+        learning_starts=100,
+        learning_rate=1e-3,
+        learning_rate_final=1e-4,
+        anneal_episodes=200,
+    )
+    assert model.current_learning_rate() == pytest.approx(1e-3)
+    model.learn(1_100)
+    assert model._training_episodes == 100
+    halfway = 1e-4 + 0.5 * (1e-3 - 1e-4)
+    assert model.current_learning_rate() == pytest.approx(halfway)
+    # The optimizer ran at the fallen rate (set before the last update, an episode earlier)
+    lr = model.policy.optimizer.param_groups[0]["lr"]
+    assert halfway <= lr <= halfway + (1e-3 - 1e-4) / 200 + 1e-12
+    model.learn(2_000, reset_num_timesteps=False)
+    assert model.current_learning_rate() == pytest.approx(1e-4)  # and no further
+    assert model.policy.optimizer.param_groups[0]["lr"] == pytest.approx(1e-4)
+
+
+def test_learning_rate_stays_the_studys_constant_by_default() -> None:
+    model = masked_dqn(RandomMaskEnv(), learning_starts=50, learning_rate=5e-4)
+    model.learn(500)
+    assert model.current_learning_rate() == 5e-4
+    assert model.policy.optimizer.param_groups[0]["lr"] == 5e-4
+    with pytest.raises(ValueError, match="anneal_episodes"):
+        masked_dqn(RandomMaskEnv(), learning_rate_final=1e-4)
+
+
 def test_shared_epsilon_one_driver() -> None:
     driver = masked_dqn(RandomMaskEnv(), learning_starts=0, exploration_decay=0.9)
     follower = masked_dqn(RandomMaskEnv(), learning_starts=0, exploration_decay=0.9, seed=1)

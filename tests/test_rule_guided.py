@@ -618,6 +618,11 @@ def test_unguided_model_is_the_studys() -> None:
     built = build_model(agent, env, penalty=100.0, seed=0, tensorboard_log=None)
     assert isinstance(built, MaskedDQN)
     assert built.rule_guidance == RuleGuidance(warmup=True, share=0.3)
+    assert built.learning_rate_final is None
+    agent = line.agent.model_copy(update={"learning_rate_final": 1e-4})
+    built = build_model(agent, env, penalty=100.0, seed=0, tensorboard_log=None, episodes=300)
+    assert isinstance(built, MaskedDQN)
+    assert (built.learning_rate_final, built.anneal_episodes) == (1e-4, 300)
 
 
 # -- config --------------------------------------------------------------------------------

@@ -44,6 +44,12 @@ class AgentConfig(_Strict):
         "sb3-dqn: plain SB3 DQN (no penalty, no duration discount)",
     )
     learning_rate: PositiveFloat = 1e-3
+    learning_rate_final: PositiveFloat | None = Field(
+        default=None,
+        description="dqn: the learning rate falls linearly from learning_rate, reaching this "
+        "after training.episodes episodes of training (the warm-up's not counted), so late "
+        "updates move the greedy policy less; null: constant, as in the study",
+    )
     gamma: float = Field(default=0.99, gt=0, le=1)
     batch_size: PositiveInt = 64
     buffer_size: PositiveInt = 100_000

@@ -48,7 +48,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.torch_layers import FlattenExtractor
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, TensorDict
-from stable_baselines3.common.utils import polyak_update
+from stable_baselines3.common.utils import polyak_update, update_learning_rate
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecNormalize
 from stable_baselines3.dqn.policies import CnnPolicy, DQNPolicy, QNetwork
 
@@ -440,6 +440,10 @@ class MaskedDQN(DQN):
         MLP on a Box observation (same actions as torch, several times faster per decision)
     :param double_q: Double DQN targets (the online network picks the next action, the target
         network values it), with the penalty on both; off by default, as in the study
+    :param learning_rate_final: the learning rate falls linearly to this over
+        ``anneal_episodes`` episodes of training (None: SB3's ``learning_rate`` schedule, which
+        runs on timesteps, the study's constant)
+    :param anneal_episodes: the episodes of that fall: the run's budget
     :param rule_guidance: learning guided by a hand-written rule whose actions the env sends
         (``RULE_ACTION``): warm-up, exploration share, margin loss
         (:class:`~gantry_sb3.learning.demonstrations.RuleGuidance`); default: none, the study's
@@ -466,6 +470,8 @@ class MaskedDQN(DQN):
         drive_exploration: bool = True,
         fast_inference: bool = True,
         double_q: bool = False,
+        learning_rate_final: float | None = None,
+        anneal_episodes: int | None = None,
         rule_guidance: RuleGuidance | None = None,
         _init_setup_model: bool = True,
         **kwargs: Any,
@@ -480,6 +486,8 @@ class MaskedDQN(DQN):
             and episode_end_gradient_steps > 0
         ):
             raise ValueError("episode_end_gradient_steps needs gradient_steps >= 0")
+        if learning_rate_final is not None and (anneal_episodes is None or anneal_episodes < 1):
+            raise ValueError("learning_rate_final needs anneal_episodes >= 1")
         keeps = rule_guidance is not None and rule_guidance.keep_demonstrations
         if keeps and kwargs.get("optimize_memory_usage"):
             # There the last entry's next observation is written over the first entry
@@ -503,6 +511,8 @@ class MaskedDQN(DQN):
         self.drive_exploration = drive_exploration
         self.fast_inference = fast_inference
         self.double_q = double_q
+        self.learning_rate_final = learning_rate_final
+        self.anneal_episodes = anneal_episodes
         self.rule_guidance = rule_guidance if rule_guidance is not None else RuleGuidance()
         # Episodes ended since training began: the clock of the rule share and the margin weight
         self._training_episodes = 0
@@ -927,6 +937,24 @@ class MaskedDQN(DQN):
             # th.rsub: 1 − dones without Tensor.__rsub__'s Python wrapper (~4 µs)
             not_done = th.rsub(replay_data.dones, 1)
             return replay_data.rewards + not_done * discounts * next_q_values
+
+    def current_learning_rate(self) -> float:
+        """The learning rate of the next update: ``learning_rate_final`` reached linearly after
+        ``anneal_episodes`` episodes of training, else SB3's schedule."""
+        if self.learning_rate_final is None or self.anneal_episodes is None:
+            return float(self.lr_schedule(self._current_progress_remaining))
+        # The episode clock: learn() runs on an unbounded step budget, so SB3's progress is 1
+        left = max(1.0 - self._training_episodes / self.anneal_episodes, 0.0)
+        start = float(self.lr_schedule(1.0))
+        return self.learning_rate_final + (start - self.learning_rate_final) * left
+
+    def _update_learning_rate(
+        self, optimizers: list[th.optim.Optimizer] | th.optim.Optimizer
+    ) -> None:
+        rate = self.current_learning_rate()
+        self.logger.record("train/learning_rate", rate)
+        for optimizer in optimizers if isinstance(optimizers, list) else [optimizers]:
+            update_learning_rate(optimizer, rate)
 
     def train(self, gradient_steps: int, batch_size: int = 100) -> None:
         """

@@ -37,8 +37,10 @@ def build_model(
     seed: int,
     tensorboard_log: Path | None,
     duration_discount: bool | None = None,
+    episodes: int | None = None,
 ) -> BaseAlgorithm:
-    """A fresh model for one agent; every hyperparameter comes from ``agent``."""
+    """A fresh model for one agent; every hyperparameter comes from ``agent``, and ``episodes``
+    (the run's budget) times ``agent.learning_rate_final``'s fall."""
     tb = str(tensorboard_log) if tensorboard_log is not None else None
     policy_kwargs: dict[str, Any] = {"net_arch": list(agent.net_arch)}
     common = {"seed": seed, "tensorboard_log": tb, "device": "cpu", "verbose": 0}
@@ -68,6 +70,8 @@ def build_model(
             exploration_decay=agent.epsilon_decay,
             fast_inference=agent.fast_inference,
             double_q=agent.double_q,
+            learning_rate_final=agent.learning_rate_final,
+            anneal_episodes=episodes,
             rule_guidance=rule_guidance(agent),
             **replay,
             **common,

@@ -115,6 +115,8 @@ class Trainer:
             path = self.checkpoint.model_path(i)
             try:
                 model = load_model(cfg.agent.algo, path, env=env)
+                if hasattr(model, "anneal_episodes") and model.learning_rate_final is not None:
+                    model.anneal_episodes = cfg.training.episodes  # a raised budget stretches it
                 path = self.checkpoint.replay_path(i)
                 if path.is_file() and hasattr(model, "load_replay_buffer"):
                     model.load_replay_buffer(path)
@@ -127,6 +129,7 @@ class Trainer:
             penalty=cfg.env.penalty,
             seed=cfg.training.seed + i,
             tensorboard_log=self.run_dir.tensorboard,
+            episodes=cfg.training.episodes,
             **kw,
         )
 
