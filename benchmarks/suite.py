@@ -17,6 +17,7 @@ again and it reuses every entry trained with the same settings (``--fresh`` retr
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
 import os
@@ -90,11 +91,21 @@ ENTRIES = [
 QUICK = ["exp2-restricted", "sarl-1-loader"]
 
 
+# A slug's longest file name adds "-s<seed>.result.json" to it; file names end at 255 bytes
+MAX_SLUG = 225
+
+
 def slug(e: Entry) -> str:
+    """The entry's name in file names: preset and overrides, cut with a hash of the whole
+    where a long override list would pass the file-name limit."""
     extra = "-".join(f"{k}-{v}" for sec in e.overrides.values() for k, v in sec.items())
     base = Path(e.preset).stem if e.preset.endswith((".yaml", ".yml")) else e.preset
     raw = (base + ("-" + extra if extra else "")).lower()
-    return re.sub(r"[^a-z0-9.]+", "-", raw).strip("-")
+    name = re.sub(r"[^a-z0-9.]+", "-", raw).strip("-")
+    if len(name) <= MAX_SLUG:
+        return name
+    digest = hashlib.sha256(name.encode()).hexdigest()[:12]
+    return f"{name[: MAX_SLUG - 13].rstrip('-')}-{digest}"
 
 
 def cli(*args: str) -> list[str]:

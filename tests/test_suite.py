@@ -128,6 +128,19 @@ def test_cached_result_knows_the_restrictions_it_trained_with(tmp_path: Path) ->
     assert suite.cached_result(own, args, 0)["best"]["throughput_per_hour"]["mean"] == 151
 
 
+def test_long_override_lists_keep_file_names_under_the_limit() -> None:
+    short = suite.Entry("x", "exp2-restricted", "preset", {"agent": {"rule_share": 0.5}})
+    assert suite.slug(short) == "exp2-restricted-rule-share-0.5"  # names of stored runs stay
+    rules = {"restrictions": {"enabled": list(range(1, 14))}}
+    agent = {f"option_{k}": 0.0001 for k in range(12)}
+    names = {
+        suite.slug(suite.Entry("x", "exp5-failures-all-stations", "preset", o))
+        for o in ({"agent": agent, "env": rules}, {"agent": {**agent, "option_0": 0.001}})
+    }
+    assert len(names) == 2  # cut names of different overrides still differ
+    assert all(len(f"{n}-s12.result.json") <= 255 for n in names)
+
+
 def test_budget_cap_and_longest_first(tmp_path: Path) -> None:
     args = _args(tmp_path)
     sarl = next(x for x in suite.ENTRIES if x.preset == "sarl-2-loaders")
