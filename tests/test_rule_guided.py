@@ -640,6 +640,8 @@ def test_unguided_model_is_the_studys() -> None:
             "keep_demonstrations and rule_guard need a guide_rule",
         ),
         ({"guide_rule": "fifo", "algo": "maskable-ppo"}, "guide_rule needs algo dqn"),
+        ({"learning_rate_final": 1e-4, "algo": "sb3-dqn"}, "learning_rate_final needs algo dqn"),
+        ({"learning_rate_final": 0.0}, "learning_rate_final"),
         (
             {"guide_rule": "fifo", "rule_warmup": False, "margin_loss_weight": 1.0},
             "margin_loss_weight needs demonstrations",
@@ -678,6 +680,7 @@ def test_config_options_are_documented() -> None:
         "pretrain_steps",
         "keep_demonstrations",
         "rule_guard",
+        "learning_rate_final",
     ):
         assert fields[name].description, name
 
@@ -699,6 +702,7 @@ def test_guided_run_resumes_from_its_checkpoint(tmp_path: Path, sarl: bool) -> N
         "rule_share": 0.5,
         "rule_share_decay": 0.9,
         "margin_loss_weight": 1.0,
+        "learning_rate_final": 1e-4,
     }
     training = {"episodes": 2, "checkpoint_every": 1, "save_replay": True, "sarl": sarl}
     cfg = load_run_config(
@@ -710,11 +714,13 @@ def test_guided_run_resumes_from_its_checkpoint(tmp_path: Path, sarl: bool) -> N
     Trainer(cfg, run).run()
     first = load_model("dqn", run.model_path(0, "checkpoint"))
     assert isinstance(first, MaskedDQN) and first.rule_guidance.share == 0.5
+    assert first.anneal_episodes == 2
     more = cfg.model_copy(update={"training": cfg.training.model_copy(update={"episodes": 4})})
     Trainer(more, run, resume=True).run()
     final = load_model("dqn", run.model_path(0, "final"))
     assert isinstance(final, MaskedDQN)
     assert final.rule_guidance == first.rule_guidance
+    assert final.anneal_episodes == 4  # the raised budget stretches the learning rate's fall
     # The rule's clock goes on from the checkpoint's. A model is saved at an episode's end
     # before it counts that episode (SB3 calls back first), as for ε: +1 or +2 after 2 episodes.
     assert first._training_episodes + 1 <= final._training_episodes <= first._training_episodes + 2

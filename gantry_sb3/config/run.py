@@ -137,6 +137,8 @@ class AgentConfig(_Strict):
 
     @model_validator(mode="after")
     def _check_rule_guidance(self) -> AgentConfig:
+        if self.learning_rate_final is not None and self.algo != "dqn":
+            raise ValueError(f"learning_rate_final needs algo dqn, not {self.algo}")
         if self.margin_loss_final > self.margin_loss_weight:
             raise ValueError("margin_loss_final must be at most margin_loss_weight")
         if self.guide_rule == "none":
