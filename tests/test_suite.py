@@ -18,16 +18,17 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _load_suite() -> Any:
-    spec = importlib.util.spec_from_file_location("suite", ROOT / "benchmarks" / "suite.py")
+def _load_benchmark(name: str) -> Any:
+    """A module of benchmarks/ (not a package) by its file name."""
+    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
-    sys.modules["suite"] = module  # dataclasses look their module up by name
+    sys.modules[name] = module  # dataclasses look their module up by name
     spec.loader.exec_module(module)
     return module
 
 
-suite = _load_suite()
+suite = _load_benchmark("suite")
 
 
 def _args(tmp_path: Path, **kw: Any) -> argparse.Namespace:
@@ -180,23 +181,13 @@ def test_episodes_to_95(tmp_path: Path) -> None:
     assert all(math.isnan(v) for v in suite.episodes_to_95(metrics))
 
 
-def _load_bench_lines() -> Any:
-    spec = importlib.util.spec_from_file_location(
-        "bench_lines", ROOT / "benchmarks" / "bench_lines.py"
-    )
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_guarded_copy_of_a_run_trained_again_is_not_reused(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     import os
     import subprocess
 
-    bench_lines = _load_bench_lines()
+    bench_lines = _load_benchmark("bench_lines")
     run = tmp_path / "line-s0"
     (run / "agent_0").mkdir(parents=True)
     model = run / "agent_0" / "best.zip"
