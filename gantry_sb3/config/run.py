@@ -136,9 +136,14 @@ class AgentConfig(_Strict):
     ppo_batch_size: PositiveInt = 64
 
     @model_validator(mode="after")
-    def _check_rule_guidance(self) -> AgentConfig:
+    def _check_learning_rate_final(self) -> AgentConfig:
+        # Only MaskedDQN counts training episodes, which the fall runs over.
         if self.learning_rate_final is not None and self.algo != "dqn":
             raise ValueError(f"learning_rate_final needs algo dqn, not {self.algo}")
+        return self
+
+    @model_validator(mode="after")
+    def _check_rule_guidance(self) -> AgentConfig:
         if self.margin_loss_final > self.margin_loss_weight:
             raise ValueError("margin_loss_final must be at most margin_loss_weight")
         if self.guide_rule == "none":
