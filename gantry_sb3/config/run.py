@@ -124,6 +124,12 @@ class AgentConfig(_Strict):
         description="with a guide_rule: gradient steps on the warm-up's transitions alone when "
         "learning_starts is reached, before the first learned action (DQfD's pre-training)",
     )
+    best_anchor_weight: NonNegativeFloat = Field(
+        default=0.0,
+        description="dqn: weight of a large-margin loss (margin above) towards the greedy "
+        "actions of the run's latest best model, on every replayed transition, so later "
+        "updates are held to what validated best; 0: off, as in the study",
+    )
     rule_guard: bool = Field(
         default=False,
         description="with a guide_rule: after training, best and final models follow the guide "
@@ -140,6 +146,12 @@ class AgentConfig(_Strict):
         # Only MaskedDQN counts training episodes, which the fall runs over.
         if self.learning_rate_final is not None and self.algo != "dqn":
             raise ValueError(f"learning_rate_final needs algo dqn, not {self.algo}")
+        return self
+
+    @model_validator(mode="after")
+    def _check_best_anchor(self) -> AgentConfig:
+        if self.best_anchor_weight > 0 and self.algo != "dqn":
+            raise ValueError(f"best_anchor_weight needs algo dqn, not {self.algo}")
         return self
 
     @model_validator(mode="after")

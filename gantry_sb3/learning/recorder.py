@@ -58,6 +58,7 @@ class EpisodeRecorder:
         on_episode: Callable[[int, dict[str, Any]], None] | None = None,
         validate: Callable[[], float] | None = None,
         validate_every: int = 50,
+        on_best: Callable[[], None] | None = None,
         tensorboard: bool = True,
     ) -> None:
         self.run = run
@@ -75,6 +76,7 @@ class EpisodeRecorder:
         self.validate = validate
         self.validate_every = validate_every
         self.last_validation: tuple[int, float] | None = None  # (episode, throughput per hour)
+        self.on_best = on_best  # called once the best models are saved (the best-model anchor)
         best = best_state or {}
         # None: not reached yet (a checkpoint before the first moving average)
         score, actions = best.get("best_score"), best.get("best_actions")
@@ -215,6 +217,8 @@ class EpisodeRecorder:
         )
         # Only once every agent's best.zip is in place: the state names their episode.
         self.best_score, self.best_actions, self.best_episode = score, actions, e
+        if self.on_best is not None:
+            self.on_best()
 
     def state(self) -> dict[str, Any]:
         return {

@@ -220,6 +220,7 @@ class Trainer:
             on_episode=self.on_episode,
             validate=self._validator(models),
             validate_every=t.validate_every,
+            on_best=self._anchor_to_best(models),
         )
         if self.checkpoint is None:
             try:
@@ -228,6 +229,32 @@ class Trainer:
                 recorder.close()
                 raise
         return recorder
+
+    def _anchor_to_best(self, models: list[BaseAlgorithm]) -> Callable[[], None] | None:
+        """With ``agent.best_anchor_weight``: what the recorder calls on each new best (anchor
+        every model to itself); on resume, the anchors start from the restored best.zip files."""
+        from gantry_sb3.learning.dqn import MaskedDQN
+
+        dqn = [m for m in models if isinstance(m, MaskedDQN) and m.best_anchor_weight > 0]
+        if not dqn:
+            return None
+        if self.resume and int(self.state.get("best_episode", -1)) > 0:
+            from stable_baselines3.common.save_util import load_from_zip_file
+
+            for i, model in enumerate(models):
+                if model in dqn:
+                    path = self.run_dir.model_path(i, "best")
+                    try:
+                        _, params, _ = load_from_zip_file(path, device="cpu")
+                        model.anchor_to_best(params["policy"])  # type: ignore[index]
+                    except Exception as exc:  # as in _model: the file is to blame
+                        raise ConfigError(f"{path} cannot be loaded: {exc!r}") from None
+
+        def on_best() -> None:
+            for model in dqn:
+                model.anchor_to_best()
+
+        return on_best
 
     def _validator(self, models: list[BaseAlgorithm]) -> Callable[[], float] | None:
         """Greedy, masked validation of the current models on fixed seeds (best_by: validation)."""
