@@ -75,18 +75,29 @@ def test_anchor_loss_teaches_the_anchors_actions() -> None:
         return float(same[choice].float().mean())
 
     before = agreement()
+    model.train(gradient_steps=400, batch_size=64)  # released: TD alone
+    assert before < 0.05 and agreement() < 0.2
+    assert "train/anchor_loss" not in model.logger.name_to_value
+    model.hold_to_best()
     model.train(gradient_steps=800, batch_size=64)
-    assert before < 0.05 and agreement() > 0.9
+    assert agreement() > 0.9
     assert model.logger.name_to_value["train/anchor_loss"] >= 0
 
 
 def test_anchor_is_set_only_with_a_weight() -> None:
     off = masked_dqn(RandomMaskEnv())
     off.anchor_to_best()
-    assert off._anchor is None
+    off.hold_to_best()
+    assert off._anchor is None and not off._anchor_held
     on = masked_dqn(RandomMaskEnv(), best_anchor_weight=0.5)
+    on.hold_to_best()
+    assert not on._anchor_held  # nothing to hold to before the first best
     on.anchor_to_best()
-    assert isinstance(on._anchor, BestAnchor)
+    assert isinstance(on._anchor, BestAnchor) and not on._anchor_held
+    on.hold_to_best()
+    assert on._anchor_held
+    on.anchor_to_best()  # a new best releases it
+    assert not on._anchor_held
     for a, b in zip(_parameters(on.q_net), _parameters(on._anchor.q_net), strict=True):
         np.testing.assert_array_equal(a, b)
     with pytest.raises(ValueError, match="best_anchor_weight"):
@@ -108,20 +119,29 @@ class _Model:
         Path(path).write_text("model")
 
 
-def test_recorder_anchors_on_each_new_best_only(tmp_path: Path) -> None:
+def test_recorder_tells_each_validation_whether_it_is_the_best(tmp_path: Path) -> None:
     stats = run_episode(make_line(LineConfig(), 0), FifoController(), 600.0)
     scores = iter([10.0, 30.0, 20.0, 30.0, 25.0])
-    calls: list[int] = []
+    calls: list[tuple[bool, int]] = []
     run = RunDirectory(tmp_path / "run")
     run.root.mkdir()
     rec = EpisodeRecorder(
         run, [_Model()], 2, target_episodes=10, validate=lambda: next(scores), validate_every=2,
-        on_best=lambda: calls.append(rec.best_episode), tensorboard=False,
+        on_validation=lambda best: calls.append((best, rec.best_episode)), tensorboard=False,
     )  # fmt: skip
     for e in range(10):
         rec.report(0, e, stats, 0.0)
+    # Called once the best models and their episode are in place; a tie is the best
+    assert calls == [(True, 2), (True, 4), (False, 4), (True, 8), (False, 8)]
+    state = rec.state()
     rec.close()
-    assert calls == [2, 4, 8]  # called once the best models and their episode are in place
+    assert state["last_validation"] == [10, 25.0]
+    again = EpisodeRecorder(
+        run, [_Model()], 2, target_episodes=12, start_episode=10, best_state=state,
+        tensorboard=False,
+    )  # fmt: skip
+    assert again.last_validation == (10, 25.0)
+    again.close()
 
 
 def _anchored(episodes: int) -> Any:
@@ -142,19 +162,27 @@ def test_resumed_run_anchors_to_its_restored_best(tmp_path: Path) -> None:
     assert run.read_state()["best_episode"] > 0
     resumed = Trainer(cfg, run, resume=True)
     models = [load_model("dqn", run.model_path(i, "checkpoint")) for i in range(2)]
-    on_best = resumed._anchor_to_best(models)
-    assert on_best is not None
+    state = resumed.state
+    # Held on resume only if the last validation was below the best
+    state["last_validation"] = [2, state["best_score"]]
+    assert resumed._anchor_to_best(models) is not None
+    assert not any(m._anchor_held for m in models)  # type: ignore[attr-defined]
+    state["last_validation"] = [2, state["best_score"] - 1.0]
+    on_validation = resumed._anchor_to_best(models)
+    assert on_validation is not None
     for i, model in enumerate(models):
-        assert isinstance(model, MaskedDQN) and model._anchor is not None
+        assert isinstance(model, MaskedDQN) and model._anchor is not None and model._anchor_held
         _, params, _ = load_from_zip_file(run.model_path(i, "best"))
         saved = {
             k[len("q_net.") :]: v for k, v in params["policy"].items() if k.startswith("q_net.")
         }
         for name, value in model._anchor.q_net.state_dict().items():
             np.testing.assert_array_equal(value.numpy(), saved[name].numpy())
-    on_best()  # a new best: each model anchors to its own current network
+    on_validation(False)
+    assert all(m._anchor_held for m in models)  # type: ignore[attr-defined]
+    on_validation(True)  # a new best: each model anchors to its own current network, released
     for model in models:
-        assert model._anchor is not None
+        assert model._anchor is not None and not model._anchor_held
         for a, b in zip(_parameters(model.q_net), _parameters(model._anchor.q_net), strict=True):
             np.testing.assert_array_equal(a, b)
     # A best.zip that cannot be read is a one-line error, not a traceback
@@ -175,6 +203,14 @@ def test_config_builds_the_anchor_weight_and_refuses_other_algos() -> None:
         tensorboard_log=None,
     )  # fmt: skip
     assert isinstance(built, MaskedDQN) and built.best_anchor_weight == 1.0
+    with pytest.raises(ConfigError, match=r"best_anchor_weight needs training\.best_by: valid"):
+        load_run_config(
+            "exp2-restricted",
+            overrides={
+                "agent": {"best_anchor_weight": 1.0},
+                "training": {"best_by": "moving_average"},
+            },
+        )
     for algo in ("sb3-dqn", "maskable-ppo"):
         with pytest.raises(ConfigError, match=f"best_anchor_weight needs algo dqn, not {algo}"):
             load_run_config(

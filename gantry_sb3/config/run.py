@@ -127,8 +127,9 @@ class AgentConfig(_Strict):
     best_anchor_weight: NonNegativeFloat = Field(
         default=0.0,
         description="dqn: weight of a large-margin loss (margin above) towards the greedy "
-        "actions of the run's latest best model, on every replayed transition, so later "
-        "updates are held to what validated best; 0: off, as in the study",
+        "actions of the run's latest best validated model, on every replayed transition, "
+        "applied after a validation below the best until one at or above it; 0: off, as in "
+        "the study",
     )
     rule_guard: bool = Field(
         default=False,
@@ -237,6 +238,13 @@ class RunConfig(_Strict):
                     f"agent.rule_guard reads the guide rule's advice from the observation: "
                     f"env.rule_hint must name {', '.join(missing)}"
                 )
+        return self
+
+    @model_validator(mode="after")
+    def _check_best_anchor_selection(self) -> RunConfig:
+        # The anchor moves and holds on validations; a moving average gives it none
+        if self.agent.best_anchor_weight > 0 and self.training.best_by != "validation":
+            raise ValueError("agent.best_anchor_weight needs training.best_by: validation")
         return self
 
     @property

@@ -1,13 +1,15 @@
 """
 The best-model anchor of :class:`~gantry_sb3.learning.dqn.MaskedDQN`: a frozen copy of the
-Q-network as it was when the run last saved its best model, whose greedy actions the learner is
-held to by DQfD's large-margin loss (``agent.best_anchor_weight``).
+Q-network as it was when the run last saved its best validated model, whose greedy actions the
+learner is pulled back to by DQfD's large-margin loss (``agent.best_anchor_weight``) while its
+validations are below the best.
 
 Why: a rule-guided learner's validated best can beat the rule while its later updates drift
-away from it (products-three-loaders: best 158-160/h, unguarded final 134-150/h). Held to the
-best model's choices on the replayed states, the network still learns from its TD loss, and a
-later model that validates at least as well becomes the new anchor; one that plays worse is
-pulled back towards the best one's choices instead of drifting further.
+away from it (products-three-loaders: best 158-160/h, unguarded final 134-150/h). Held to its
+anchor at every update, a learner stays where its first best put it, the rule's level (measured
+there: 151/h at every validation for 550 episodes), so the loss applies only after a
+validation below the best, and a validation at or above the best takes the new model as the
+anchor and releases it.
 
 The loss is the margin loss of :func:`~gantry_sb3.learning.demonstrations.large_margin_loss`
 with the anchor's masked argmax as the demonstrated action, on every sampled transition.

@@ -449,8 +449,9 @@ class MaskedDQN(DQN):
         (``RULE_ACTION``): warm-up, exploration share, margin loss
         (:class:`~gantry_sb3.learning.demonstrations.RuleGuidance`); default: none, the study's
     :param best_anchor_weight: weight of the margin loss (margin ``rule_guidance.margin``)
-        towards the greedy actions of the network as it was at the last :meth:`anchor_to_best`
-        (:mod:`gantry_sb3.learning.anchor`); 0: off, as in the study
+        towards the greedy actions of the network as it was at the last :meth:`anchor_to_best`,
+        while :meth:`hold_to_best` holds it there (:mod:`gantry_sb3.learning.anchor`); 0: off,
+        as in the study
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
@@ -525,6 +526,7 @@ class MaskedDQN(DQN):
         # Set by anchor_to_best (None until the run's first best model); not saved with the
         # model: the run directory's best.zip holds its weights
         self._anchor: BestAnchor | None = None
+        self._anchor_held = False  # the anchor's loss applies (hold_to_best)
         # Episodes ended since training began: the clock of the rule share and the margin weight
         self._training_episodes = 0
         self._pretrained = False  # the pre-training steps are owed (once, when training begins)
@@ -675,17 +677,24 @@ class MaskedDQN(DQN):
         return [*super()._excluded_save_params(), "_fast_q", "_policy_parameters", "_anchor"]
 
     def anchor_to_best(self, state: dict[str, th.Tensor] | None = None) -> None:
-        """Hold later updates to the greedy actions of the current network (the one just saved
-        as best), or of the policy weights ``state`` (a saved best model's, on resume). A no-op
-        with ``best_anchor_weight`` 0."""
+        """Take the current network (the one just saved as best), or the policy weights
+        ``state`` (a saved best model's, on resume), as the anchor, released until
+        :meth:`hold_to_best`: a model that validates as the best learns freely. A no-op with
+        ``best_anchor_weight`` 0."""
         if self.best_anchor_weight <= 0:
             return
+        self._anchor_held = False
         if state is None:
             self._anchor = BestAnchor(self.q_net)
         else:
             prefix = "q_net."
             q_state = {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}
             self._anchor = BestAnchor.from_state(self.q_net, q_state)
+
+    def hold_to_best(self) -> None:
+        """Apply the anchor's loss from the next update on (a validation fell below the best),
+        until the next :meth:`anchor_to_best`."""
+        self._anchor_held = self._anchor is not None
 
     def _setup_learn(
         self,
@@ -995,7 +1004,8 @@ class MaskedDQN(DQN):
 
         losses, q_max, margin_losses, anchor_losses = [], [], [], []
         margin_weight = self.rule_guidance.margin_weight(self._training_episodes)
-        anchor = self._anchor  # one read: anchor_to_best may run in another agent's thread
+        # Read once: the recorder may move the anchor from another agent's thread
+        anchor = self._anchor if self._anchor_held else None
         for _ in range(gradient_steps):
             replay_data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
             target_q_values = self._td_target(replay_data)
