@@ -681,7 +681,6 @@ def test_config_options_are_documented() -> None:
         "keep_demonstrations",
         "rule_guard",
         "learning_rate_final",
-        "best_anchor_weight",
     ):
         assert fields[name].description, name
 

@@ -124,13 +124,6 @@ class AgentConfig(_Strict):
         description="with a guide_rule: gradient steps on the warm-up's transitions alone when "
         "learning_starts is reached, before the first learned action (DQfD's pre-training)",
     )
-    best_anchor_weight: NonNegativeFloat = Field(
-        default=0.0,
-        description="dqn: weight of a large-margin loss (margin above) towards the greedy "
-        "actions of the run's latest best validated model, on every replayed transition, "
-        "applied after a validation below the best until one at or above it; 0: off, as in "
-        "the study",
-    )
     rule_guard: bool = Field(
         default=False,
         description="with a guide_rule: after training, best and final models follow the guide "
@@ -147,12 +140,6 @@ class AgentConfig(_Strict):
         # Only MaskedDQN counts training episodes, which the fall runs over.
         if self.learning_rate_final is not None and self.algo != "dqn":
             raise ValueError(f"learning_rate_final needs algo dqn, not {self.algo}")
-        return self
-
-    @model_validator(mode="after")
-    def _check_best_anchor(self) -> AgentConfig:
-        if self.best_anchor_weight > 0 and self.algo != "dqn":
-            raise ValueError(f"best_anchor_weight needs algo dqn, not {self.algo}")
         return self
 
     @model_validator(mode="after")
@@ -238,13 +225,6 @@ class RunConfig(_Strict):
                     f"agent.rule_guard reads the guide rule's advice from the observation: "
                     f"env.rule_hint must name {', '.join(missing)}"
                 )
-        return self
-
-    @model_validator(mode="after")
-    def _check_best_anchor_selection(self) -> RunConfig:
-        # The anchor moves and holds on validations; a moving average gives it none
-        if self.agent.best_anchor_weight > 0 and self.training.best_by != "validation":
-            raise ValueError("agent.best_anchor_weight needs training.best_by: validation")
         return self
 
     @property

@@ -52,7 +52,6 @@ from stable_baselines3.common.utils import polyak_update, update_learning_rate
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecNormalize
 from stable_baselines3.dqn.policies import CnnPolicy, DQNPolicy, QNetwork
 
-from gantry_sb3.learning.anchor import BestAnchor
 from gantry_sb3.learning.demonstrations import (
     NO_RULE_ACTION,
     RuleGuidance,
@@ -448,10 +447,6 @@ class MaskedDQN(DQN):
     :param rule_guidance: learning guided by a hand-written rule whose actions the env sends
         (``RULE_ACTION``): warm-up, exploration share, margin loss
         (:class:`~gantry_sb3.learning.demonstrations.RuleGuidance`); default: none, the study's
-    :param best_anchor_weight: weight of the margin loss (margin ``rule_guidance.margin``)
-        towards the greedy actions of the network as it was at the last :meth:`anchor_to_best`,
-        while :meth:`hold_to_best` holds it there (:mod:`gantry_sb3.learning.anchor`); 0: off,
-        as in the study
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
@@ -478,7 +473,6 @@ class MaskedDQN(DQN):
         learning_rate_final: float | None = None,
         anneal_episodes: int | None = None,
         rule_guidance: RuleGuidance | None = None,
-        best_anchor_weight: float = 0.0,
         _init_setup_model: bool = True,
         **kwargs: Any,
     ) -> None:
@@ -494,8 +488,6 @@ class MaskedDQN(DQN):
             raise ValueError("episode_end_gradient_steps needs gradient_steps >= 0")
         if learning_rate_final is not None and (anneal_episodes is None or anneal_episodes < 1):
             raise ValueError("learning_rate_final needs anneal_episodes >= 1")
-        if not best_anchor_weight >= 0:
-            raise ValueError("best_anchor_weight must be >= 0")
         keeps = rule_guidance is not None and rule_guidance.keep_demonstrations
         if keeps and kwargs.get("optimize_memory_usage"):
             # There the last entry's next observation is written over the first entry
@@ -522,11 +514,6 @@ class MaskedDQN(DQN):
         self.learning_rate_final = learning_rate_final
         self.anneal_episodes = anneal_episodes
         self.rule_guidance = rule_guidance if rule_guidance is not None else RuleGuidance()
-        self.best_anchor_weight = best_anchor_weight
-        # Set by anchor_to_best (None until the run's first best model); not saved with the
-        # model: the run directory's best.zip holds its weights
-        self._anchor: BestAnchor | None = None
-        self._anchor_held = False  # the anchor's loss applies (hold_to_best)
         # Episodes ended since training began: the clock of the rule share and the margin weight
         self._training_episodes = 0
         self._pretrained = False  # the pre-training steps are owed (once, when training begins)
@@ -674,27 +661,7 @@ class MaskedDQN(DQN):
     def _excluded_save_params(self) -> list[str]:
         # The numpy mirror and the parameter list only refer to the policy's weights; both are
         # rebuilt on load
-        return [*super()._excluded_save_params(), "_fast_q", "_policy_parameters", "_anchor"]
-
-    def anchor_to_best(self, state: dict[str, th.Tensor] | None = None) -> None:
-        """Take the current network (the one just saved as best), or the policy weights
-        ``state`` (a saved best model's, on resume), as the anchor, released until
-        :meth:`hold_to_best`: a model that validates as the best learns freely. A no-op with
-        ``best_anchor_weight`` 0."""
-        if self.best_anchor_weight <= 0:
-            return
-        self._anchor_held = False
-        if state is None:
-            self._anchor = BestAnchor(self.q_net)
-        else:
-            prefix = "q_net."
-            q_state = {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}
-            self._anchor = BestAnchor.from_state(self.q_net, q_state)
-
-    def hold_to_best(self) -> None:
-        """Apply the anchor's loss from the next update on (a validation fell below the best),
-        until the next :meth:`anchor_to_best`."""
-        self._anchor_held = self._anchor is not None
+        return [*super()._excluded_save_params(), "_fast_q", "_policy_parameters"]
 
     def _setup_learn(
         self,
@@ -1002,10 +969,8 @@ class MaskedDQN(DQN):
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
 
-        losses, q_max, margin_losses, anchor_losses = [], [], [], []
+        losses, q_max, margin_losses = [], [], []
         margin_weight = self.rule_guidance.margin_weight(self._training_episodes)
-        # Read once: the recorder may move the anchor from another agent's thread
-        anchor = self._anchor if self._anchor_held else None
         for _ in range(gradient_steps):
             replay_data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
             target_q_values = self._td_target(replay_data)
@@ -1024,16 +989,6 @@ class MaskedDQN(DQN):
                 )
                 margin_losses.append(margin_loss.item())
                 loss = loss + margin_weight * margin_loss
-            if anchor is not None:
-                allowed = replay_data.penalties == 0
-                anchor_loss = large_margin_loss(
-                    q_values,
-                    anchor.actions(replay_data.observations, allowed),
-                    allowed,
-                    self.rule_guidance.margin,
-                )
-                anchor_losses.append(anchor_loss.item())
-                loss = loss + self.best_anchor_weight * anchor_loss
             q_max.append(q_values.detach().amax(dim=1).mean().item())
 
             # What optimizer.zero_grad() does (set_to_none), without its profiler scope (~25 µs)
@@ -1052,8 +1007,6 @@ class MaskedDQN(DQN):
         if margin_losses:
             self.logger.record("train/margin_loss", _mean(margin_losses))
             self.logger.record("train/margin_weight", margin_weight)
-        if anchor_losses:
-            self.logger.record("train/anchor_loss", _mean(anchor_losses))
 
     # -- acting ---------------------------------------------------------------------------------
 

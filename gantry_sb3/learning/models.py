@@ -73,7 +73,6 @@ def build_model(
             learning_rate_final=agent.learning_rate_final,
             anneal_episodes=episodes,
             rule_guidance=rule_guidance(agent),
-            best_anchor_weight=agent.best_anchor_weight,
             **replay,
             **common,
         )

@@ -58,7 +58,6 @@ class EpisodeRecorder:
         on_episode: Callable[[int, dict[str, Any]], None] | None = None,
         validate: Callable[[], float] | None = None,
         validate_every: int = 50,
-        on_validation: Callable[[bool], None] | None = None,
         tensorboard: bool = True,
     ) -> None:
         self.run = run
@@ -75,15 +74,8 @@ class EpisodeRecorder:
         # With a validator, best.zip is the best validated model, not the best moving average.
         self.validate = validate
         self.validate_every = validate_every
+        self.last_validation: tuple[int, float] | None = None  # (episode, throughput per hour)
         best = best_state or {}
-        last = best.get("last_validation")
-        # (episode, throughput per hour)
-        self.last_validation: tuple[int, float] | None = (
-            (int(last[0]), float(last[1])) if last else None
-        )
-        # Called after each validation with whether it gave the best models (the best-model
-        # anchor of agent.best_anchor_weight)
-        self.on_validation = on_validation
         # None: not reached yet (a checkpoint before the first moving average)
         score, actions = best.get("best_score"), best.get("best_actions")
         self.best_score = float(score) if score is not None else -np.inf
@@ -213,11 +205,8 @@ class EpisodeRecorder:
         # Ties take the later model: it plays the validation alike after more training. A
         # rule-anchored learner validates alike all run, and its model of episode 50 fell 4%
         # below its final one on 50 other episodes (g3-stoch-fail, g3-stoch-overhead).
-        best = score >= self.best_score
-        if best:
+        if score >= self.best_score:
             self._save_best(score, np.inf, e)
-        if self.on_validation is not None:
-            self.on_validation(best)
 
     def _save_best(self, score: float, actions: float, e: int) -> None:
         self._writing = "the best models"
@@ -235,7 +224,6 @@ class EpisodeRecorder:
             "best_actions": self.best_actions if np.isfinite(self.best_actions) else None,
             "best_episode": self.best_episode,
             "recent": list(self.recent),
-            "last_validation": list(self.last_validation) if self.last_validation else None,
             "wall_seconds": self.wall_seconds,
             "num_timesteps": [int(m.num_timesteps) for m in self.models],
         }

@@ -220,7 +220,6 @@ class Trainer:
             on_episode=self.on_episode,
             validate=self._validator(models),
             validate_every=t.validate_every,
-            on_validation=self._anchor_to_best(models),
         )
         if self.checkpoint is None:
             try:
@@ -229,41 +228,6 @@ class Trainer:
                 recorder.close()
                 raise
         return recorder
-
-    def _anchor_to_best(self, models: list[BaseAlgorithm]) -> Callable[[bool], None] | None:
-        """With ``agent.best_anchor_weight``: what the recorder calls after each validation (a
-        new best: every model is its own anchor, released; else: held to the anchor). On resume
-        the anchors start from the restored best.zip files, held if the last validation was
-        below the best."""
-        from gantry_sb3.learning.dqn import MaskedDQN
-
-        dqn = [m for m in models if isinstance(m, MaskedDQN) and m.best_anchor_weight > 0]
-        if not dqn:
-            return None
-        if self.resume and int(self.state.get("best_episode", -1)) > 0:
-            from stable_baselines3.common.save_util import load_from_zip_file
-
-            for i, model in enumerate(models):
-                if model in dqn:
-                    path = self.run_dir.model_path(i, "best")
-                    try:
-                        _, params, _ = load_from_zip_file(path, device="cpu")
-                        model.anchor_to_best(params["policy"])  # type: ignore[index]
-                    except Exception as exc:  # as in _model: the file is to blame
-                        raise ConfigError(f"{path} cannot be loaded: {exc!r}") from None
-            last, best = self.state.get("last_validation"), self.state.get("best_score")
-            if last and best is not None and float(last[1]) < float(best):
-                for model in dqn:
-                    model.hold_to_best()
-
-        def on_validation(best: bool) -> None:
-            for model in dqn:
-                if best:
-                    model.anchor_to_best()
-                else:
-                    model.hold_to_best()
-
-        return on_validation
 
     def _validator(self, models: list[BaseAlgorithm]) -> Callable[[], float] | None:
         """Greedy, masked validation of the current models on fixed seeds (best_by: validation)."""
