@@ -327,6 +327,9 @@ def main() -> None:
     )
     p.add_argument("--agent", nargs="*", default=[], help="agent overrides key=value (ablations)")
     p.add_argument("--env", nargs="*", default=[], help="env overrides key=value (ablations)")
+    p.add_argument(
+        "--training", nargs="*", default=[], help="training overrides key=value (ablations)"
+    )
     p.add_argument("--fresh", action="store_true")
     p.add_argument(
         "--guard",
@@ -346,7 +349,11 @@ def main() -> None:
     if unknown:
         p.error(f"--extra: no preset named {', '.join(unknown)}")
     out = Path(args.out)
-    overrides = {**parse_overrides(args.agent, "agent"), **parse_overrides(args.env, "env")}
+    overrides = {
+        **parse_overrides(args.agent, "agent"),
+        **parse_overrides(args.env, "env"),
+        **parse_overrides(args.training, "training"),
+    }
     lines = write_generated(out)
     entries = [
         suite.Entry(name, str(path), "generated", overrides, study=describe_file(path))
