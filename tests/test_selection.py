@@ -133,9 +133,7 @@ def test_rollback_restores_the_masked_dqn(tmp_path: Path) -> None:
 
     from gantry_sb3.learning.dqn import MaskedDQN
 
-    model = MaskedDQN(
-        "MlpPolicy", gym.make("CartPole-v1"), learning_starts=0, train_freq=4, seed=0
-    )
+    model = MaskedDQN("MlpPolicy", gym.make("CartPole-v1"), learning_starts=0, train_freq=4, seed=0)
     run = RunDirectory(tmp_path / "run")
     run.root.mkdir()
     scores = iter([50.0, 10.0])
