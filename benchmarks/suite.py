@@ -249,7 +249,6 @@ def run_entry(e: Entry, args: argparse.Namespace, seed: int) -> dict[str, Any]:
     state = RunDirectory(root).read_state()
     result["episodes"] = state["episode"]
     result["best_episode"] = state.get("best_episode")
-    result["rollbacks"] = state.get("rollbacks")
     result["to95"] = episodes_to_95(root / "metrics.csv")
     result["eval_wall"] = time.perf_counter() - t1
     keep = {k: v for k, v in result.items() if k != "entry"}

@@ -188,14 +188,6 @@ class TrainingConfig(_Strict):
     )
     validate_every: PositiveInt = 50
     validation_episodes: PositiveInt = 3
-    rollback_below: float | None = Field(
-        default=None,
-        gt=0,
-        le=1,
-        description="best_by validation: a validation below this fraction of the best one so "
-        "far puts the best models back, and training goes on from them (off: none); the last "
-        "validation never does, so final.zip is the model training ended with",
-    )
     validation_minutes: PositiveFloat = Field(
         default=60.0, description="simulated minutes of each validation episode"
     )
@@ -213,12 +205,6 @@ class TrainingConfig(_Strict):
     checkpoint_every: PositiveInt = 50
     save_replay: bool = False
     sarl: bool = False
-
-    @model_validator(mode="after")
-    def _check_rollback(self) -> TrainingConfig:
-        if self.rollback_below is not None and self.best_by != "validation":
-            raise ValueError("rollback_below needs best_by: validation (it rolls back to best.zip)")
-        return self
 
 
 class RunConfig(_Strict):

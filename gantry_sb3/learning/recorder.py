@@ -58,7 +58,6 @@ class EpisodeRecorder:
         on_episode: Callable[[int, dict[str, Any]], None] | None = None,
         validate: Callable[[], float] | None = None,
         validate_every: int = 50,
-        rollback_below: float | None = None,
         tensorboard: bool = True,
     ) -> None:
         self.run = run
@@ -76,9 +75,7 @@ class EpisodeRecorder:
         self.validate = validate
         self.validate_every = validate_every
         self.last_validation: tuple[int, float] | None = None  # (episode, throughput per hour)
-        self.rollback_below = rollback_below
         best = best_state or {}
-        self.rollbacks = int(best.get("rollbacks", 0) or 0)
         # None: not reached yet (a checkpoint before the first moving average)
         score, actions = best.get("best_score"), best.get("best_actions")
         self.best_score = float(score) if score is not None else -np.inf
@@ -210,29 +207,6 @@ class EpisodeRecorder:
         # below its final one on 50 other episodes (g3-stoch-fail, g3-stoch-overhead).
         if score >= self.best_score:
             self._save_best(score, np.inf, e)
-        elif self._rolls_back(score):
-            self._roll_back(e)
-
-    def _rolls_back(self, score: float) -> bool:
-        """training.rollback_below: a validation that fell that far below the best, before the
-        last one (final.zip stays the model training ended with, never a copy of best)."""
-        return (
-            self.rollback_below is not None
-            and not self.done
-            and self.best_episode > 0
-            and score < self.rollback_below * self.best_score
-        )
-
-    def _roll_back(self, e: int) -> None:
-        """Training goes on from the best models. Safe to swap the weights here: one agent runs
-        at a time (threaded views hand the turn on; the other modes have one thread)."""
-        self._writing = "the best models (read back for a rollback)"
-        for i, model in enumerate(self.models):
-            model.set_parameters(str(self.run.model_path(i, "best")))
-        self.rollbacks += 1
-        if self._tb is not None:
-            self._tb.add_scalar("line/rollbacks", self.rollbacks, e)
-            self._tb.flush()
 
     def _save_best(self, score: float, actions: float, e: int) -> None:
         self._writing = "the best models"
@@ -249,7 +223,6 @@ class EpisodeRecorder:
             "best_score": self.best_score if np.isfinite(self.best_score) else None,
             "best_actions": self.best_actions if np.isfinite(self.best_actions) else None,
             "best_episode": self.best_episode,
-            "rollbacks": self.rollbacks,
             "recent": list(self.recent),
             "wall_seconds": self.wall_seconds,
             "num_timesteps": [int(m.num_timesteps) for m in self.models],

@@ -220,7 +220,6 @@ class Trainer:
             on_episode=self.on_episode,
             validate=self._validator(models),
             validate_every=t.validate_every,
-            rollback_below=t.rollback_below,
         )
         if self.checkpoint is None:
             try:
