@@ -681,6 +681,7 @@ def test_config_options_are_documented() -> None:
         "keep_demonstrations",
         "rule_guard",
         "learning_rate_final",
+        "average_episodes",
     ):
         assert fields[name].description, name
 

@@ -50,6 +50,12 @@ class AgentConfig(_Strict):
         "after training.episodes episodes of training (the warm-up's not counted), so late "
         "updates move the greedy policy less; null: constant, as in the study",
     )
+    average_episodes: PositiveInt | None = Field(
+        default=None,
+        description="dqn: act, validate and save with an exponential moving average of the "
+        "Q-network's weights over about this many episodes (weight averaging), so one late "
+        "update moves the greedy policy less; null: the latest weights, as in the study",
+    )
     gamma: float = Field(default=0.99, gt=0, le=1)
     batch_size: PositiveInt = 64
     buffer_size: PositiveInt = 100_000
@@ -140,6 +146,8 @@ class AgentConfig(_Strict):
         # Only MaskedDQN counts training episodes, which the fall runs over.
         if self.learning_rate_final is not None and self.algo != "dqn":
             raise ValueError(f"learning_rate_final needs algo dqn, not {self.algo}")
+        if self.average_episodes is not None and self.algo != "dqn":
+            raise ValueError(f"average_episodes needs algo dqn, not {self.algo}")
         return self
 
     @model_validator(mode="after")

@@ -374,9 +374,30 @@ class MaskedDQNPolicy(DQNPolicy):
     modes directly.
     """
 
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
+    def __init__(self, *args: Any, average_weights: bool = False, **kwargs: Any) -> None:
+        # Read by _build, which DQNPolicy.__init__ calls
+        self.average_weights = average_weights
         super().__init__(*args, **kwargs)
         self._mode_matters = any(type(m) not in _MODE_FREE_MODULES for m in self.q_net.modules())
+
+    def _build(self, lr_schedule: Any) -> None:
+        super()._build(lr_schedule)
+        if self.average_weights:
+            # Not in the optimizer: MaskedDQN moves it towards q_net (see ``average_episodes``)
+            self.q_net_average = self.make_q_net()
+            self.q_net_average.load_state_dict(self.q_net.state_dict())
+            self.q_net_average.set_training_mode(False)
+
+    @property
+    def acting_q_net(self) -> QNetwork:
+        """The Q-network that picks actions: the weight average where there is one."""
+        return self.q_net_average if self.average_weights else self.q_net
+
+    def _predict(self, observation: Any, deterministic: bool = True) -> th.Tensor:
+        return self.acting_q_net._predict(observation, deterministic=deterministic)
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        return {**super()._get_constructor_parameters(), "average_weights": self.average_weights}
 
     def set_training_mode(self, mode: bool) -> None:
         if not self._mode_matters:
@@ -444,6 +465,12 @@ class MaskedDQN(DQN):
         ``anneal_episodes`` episodes of training (None: SB3's ``learning_rate`` schedule, which
         runs on timesteps, the study's constant)
     :param anneal_episodes: the episodes of that fall: the run's budget
+    :param average_episodes: act (and save, export, serve) with an exponential moving average
+        of the learned Q-network's weights over about this many episodes, updated at each
+        episode end, instead of the latest weights (weight averaging, Nikishin et al. 2018): a
+        late update that flips the greedy policy into a worse cycle moves the average only a
+        little. The average starts from the weights of the first training call (after the
+        pre-training). None: the latest weights, as in the study
     :param rule_guidance: learning guided by a hand-written rule whose actions the env sends
         (``RULE_ACTION``): warm-up, exploration share, margin loss
         (:class:`~gantry_sb3.learning.demonstrations.RuleGuidance`); default: none, the study's
@@ -472,6 +499,7 @@ class MaskedDQN(DQN):
         double_q: bool = False,
         learning_rate_final: float | None = None,
         anneal_episodes: int | None = None,
+        average_episodes: int | None = None,
         rule_guidance: RuleGuidance | None = None,
         _init_setup_model: bool = True,
         **kwargs: Any,
@@ -488,6 +516,8 @@ class MaskedDQN(DQN):
             raise ValueError("episode_end_gradient_steps needs gradient_steps >= 0")
         if learning_rate_final is not None and (anneal_episodes is None or anneal_episodes < 1):
             raise ValueError("learning_rate_final needs anneal_episodes >= 1")
+        if average_episodes is not None and average_episodes < 1:
+            raise ValueError("average_episodes must be at least 1")
         keeps = rule_guidance is not None and rule_guidance.keep_demonstrations
         if keeps and kwargs.get("optimize_memory_usage"):
             # There the last entry's next observation is written over the first entry
@@ -495,6 +525,8 @@ class MaskedDQN(DQN):
         kwargs = {**STUDY_DEFAULTS, **kwargs}
         kwargs["replay_buffer_class"] = kwargs.get("replay_buffer_class") or MaskedReplayBuffer
         kwargs["policy_kwargs"] = _default_policy_kwargs(kwargs.get("policy_kwargs"))
+        if average_episodes is not None:
+            kwargs["policy_kwargs"]["average_weights"] = True
         # DQN.__init__ resets exploration_rate to 0 through the property: give it a holder of
         # its own, replaced below (an ``epsilon`` passed in keeps its value)
         self.epsilon = SharedEpsilon()
@@ -502,6 +534,8 @@ class MaskedDQN(DQN):
         self.epsilon = (
             epsilon if epsilon is not None else SharedEpsilon(self.exploration_initial_eps)
         )
+        if average_episodes is not None and not issubclass(self.policy_class, MaskedDQNPolicy):
+            raise ValueError("average_episodes needs a MaskedDQNPolicy (the MlpPolicy)")
         self.penalty = penalty
         self.duration_discount = duration_discount
         self.gradient_step_prob = gradient_step_prob
@@ -513,6 +547,8 @@ class MaskedDQN(DQN):
         self.double_q = double_q
         self.learning_rate_final = learning_rate_final
         self.anneal_episodes = anneal_episodes
+        self.average_episodes = average_episodes
+        self._average_started = False  # the average is set to the weights at the first train()
         self.rule_guidance = rule_guidance if rule_guidance is not None else RuleGuidance()
         # Episodes ended since training began: the clock of the rule share and the margin weight
         self._training_episodes = 0
@@ -620,10 +656,16 @@ class MaskedDQN(DQN):
         if restored[0] is not None and restored[1] is not None:
             self._rng, self._replay_rng = restored
         self.replay_buffer.rng = self._replay_rng
-        use_fast = self.fast_inference and NumpyQNetwork.supports(self.q_net)
-        self._fast_q = NumpyQNetwork(self.q_net) if use_fast else None
+        acting = self.acting_q_net
+        use_fast = self.fast_inference and NumpyQNetwork.supports(acting)
+        self._fast_q = NumpyQNetwork(acting) if use_fast else None
         # For gradient clipping: walking the modules for them at each step costs ~25 µs
         self._policy_parameters = list(self.policy.parameters())
+
+    @property
+    def acting_q_net(self) -> QNetwork:
+        """The Q-network that picks actions (``q_net``, or its weight average)."""
+        return getattr(self.policy, "acting_q_net", self.q_net)  # type: ignore[no-any-return]
 
     def _duration_gamma(self) -> float | None:
         return self.gamma if self.duration_discount else None
@@ -758,7 +800,7 @@ class MaskedDQN(DQN):
         if self._fast_q is not None:
             return self._fast_q(obs)
         with th.no_grad():
-            return self.q_net(th.as_tensor(obs, device=self.device)).cpu().numpy()
+            return self.acting_q_net(th.as_tensor(obs, device=self.device)).cpu().numpy()
 
     def _sample_action(
         self,
@@ -895,6 +937,10 @@ class MaskedDQN(DQN):
                 )
                 self._due_gradient_steps += int(due)
             self._due_gradient_steps += self.episode_end_gradient_steps * n_done
+            if self.average_episodes is not None and n_done and self._average_started:
+                # Each episode end moves the average 1/N of the way, n_done times
+                tau = 1.0 - (1.0 - 1.0 / self.average_episodes) ** n_done
+                polyak_update(self.q_net.parameters(), self.acting_q_net.parameters(), tau)
             if self.drive_exploration and self.exploration_decay is not None and n_done:
                 self.exploration_rate = max(
                     self.exploration_final_eps,
@@ -999,6 +1045,11 @@ class MaskedDQN(DQN):
             self.policy.optimizer.step()
 
         self._n_updates += gradient_steps
+        if self.average_episodes is not None and not self._average_started:
+            # The first training call holds the pre-training: start the average from it, not
+            # from the initial weights the first learned actions would otherwise follow
+            self._average_started = True
+            polyak_update(self.q_net.parameters(), self.acting_q_net.parameters(), 1.0)
         if self._fast_q is not None and not self._fast_q.views_parameters:
             self._fast_q.refresh()
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")

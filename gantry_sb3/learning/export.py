@@ -180,7 +180,8 @@ class _PolicyLogits(th.nn.Module):
 def score_network(model: Any, algo: str) -> tuple[th.nn.Module, str]:
     """The torch module mapping observations to the model's action scores, and their name."""
     if algo in ("dqn", "sb3-dqn"):
-        return _QValues(model.q_net), "q_values"
+        # MaskedDQN acts with its weight average where it keeps one
+        return _QValues(getattr(model, "acting_q_net", model.q_net)), "q_values"
     if algo == "maskable-ppo":
         return _PolicyLogits(model.policy), "logits"
     raise ConfigError(f"cannot export models of algorithm {algo!r}")

@@ -72,6 +72,7 @@ def build_model(
             double_q=agent.double_q,
             learning_rate_final=agent.learning_rate_final,
             anneal_episodes=episodes,
+            average_episodes=agent.average_episodes,
             rule_guidance=rule_guidance(agent),
             **replay,
             **common,
