@@ -704,6 +704,7 @@ def test_guided_run_resumes_from_its_checkpoint(tmp_path: Path, sarl: bool) -> N
         "rule_share_decay": 0.9,
         "margin_loss_weight": 1.0,
         "learning_rate_final": 1e-4,
+        "average_episodes": 3,
     }
     training = {"episodes": 2, "checkpoint_every": 1, "save_replay": True, "sarl": sarl}
     cfg = load_run_config(
@@ -721,6 +722,9 @@ def test_guided_run_resumes_from_its_checkpoint(tmp_path: Path, sarl: bool) -> N
     final = load_model("dqn", run.model_path(0, "final"))
     assert isinstance(final, MaskedDQN)
     assert final.rule_guidance == first.rule_guidance
+    # The weight average is kept through the checkpoint, apart from the latest weights
+    assert final._average_started and final.average_episodes == 3
+    assert not th.equal(final.acting_q_net.q_net[0].weight, final.q_net.q_net[0].weight)
     assert final.anneal_episodes == 4  # the raised budget stretches the learning rate's fall
     # The rule's clock goes on from the checkpoint's. A model is saved at an episode's end
     # before it counts that episode (SB3 calls back first), as for ε: +1 or +2 after 2 episodes.
