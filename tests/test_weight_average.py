@@ -49,6 +49,26 @@ def test_actions_follow_the_average_not_the_latest_weights(fast_inference: bool)
     assert (plain.predict(obs, deterministic=True)[0] == 1).all()
 
 
+@pytest.mark.parametrize("fast_inference", [True, False])
+def test_training_explores_with_the_latest_weights(fast_inference: bool) -> None:
+    model = masked_dqn(
+        RandomMaskEnv(), learning_starts=20, average_episodes=10, fast_inference=fast_inference
+    )
+    model.learn(40)  # sets up the env's observation and restrictions
+    _set_output_bias(model.q_net, [0.0, 5.0, 4.0, 3.0, 2.0])  # ranks 1, 2, 3, 4, 0
+    _set_output_bias(model.acting_q_net, [5.0, 0.0, 1.0, 2.0, 3.0])  # ranks 0, 4, 3, 2, 1
+    model.exploration_rate = 0.0
+    model._restrictions.set_allowed(0, np.array([False, True, True, True, True]))
+    actions, _ = model._sample_action(model.learning_starts)
+    assert actions[0] == 1  # the latest weights' best allowed action
+    chosen, _ = model.predict(
+        model._last_obs,
+        deterministic=True,
+        action_masks=np.array([[False, True, True, True, True]]),
+    )
+    assert chosen[0] == 4  # the average's
+
+
 def test_average_starts_at_the_first_training_call_then_moves_one_nth_per_episode() -> None:
     model = masked_dqn(
         RandomMaskEnv(episode_length=(10, 10), terminate=False),

@@ -465,12 +465,14 @@ class MaskedDQN(DQN):
         ``anneal_episodes`` episodes of training (None: SB3's ``learning_rate`` schedule, which
         runs on timesteps, the study's constant)
     :param anneal_episodes: the episodes of that fall: the run's budget
-    :param average_episodes: act (and save, export, serve) with an exponential moving average
-        of the learned Q-network's weights over about this many episodes, updated at each
-        episode end, instead of the latest weights (weight averaging, Nikishin et al. 2018): a
-        late update that flips the greedy policy into a worse cycle moves the average only a
-        little. The average starts from the weights of the first training call (after the
-        pre-training). None: the latest weights, as in the study
+    :param average_episodes: act outside training (``predict``: validation, evaluation, the
+        guard, ``serve``; and ``export``) with an exponential moving average of the learned
+        Q-network's weights over about this many episodes, updated at each episode end,
+        instead of the latest weights (weight averaging, Nikishin et al. 2018): a late update
+        that flips the greedy policy into a worse cycle moves the average only a little.
+        Training's own ε-greedy steps keep the learned weights. The average starts from the
+        weights of the first training call (after the pre-training). None: the latest
+        weights, as in the study
     :param rule_guidance: learning guided by a hand-written rule whose actions the env sends
         (``RULE_ACTION``): warm-up, exploration share, margin loss
         (:class:`~gantry_sb3.learning.demonstrations.RuleGuidance`); default: none, the study's
@@ -571,7 +573,10 @@ class MaskedDQN(DQN):
         self._next_restrictions: ActionRestrictions | None = None
         self._durations: np.ndarray | None = None
         self._env_has_masks = False
+        # numpy mirrors of q_net (training's collection) and of the acting network (the same
+        # object unless average_episodes is set)
         self._fast_q: NumpyQNetwork | None = None
+        self._fast_acting_q: NumpyQNetwork | None = None
         self._policy_parameters: list[th.nn.Parameter] = []
         # Set after training by agent.rule_guard's calibration (saved with the model); None:
         # greedy steps take the learned argmax, as in the study
@@ -656,9 +661,11 @@ class MaskedDQN(DQN):
         if restored[0] is not None and restored[1] is not None:
             self._rng, self._replay_rng = restored
         self.replay_buffer.rng = self._replay_rng
-        acting = self.acting_q_net
-        use_fast = self.fast_inference and NumpyQNetwork.supports(acting)
-        self._fast_q = NumpyQNetwork(acting) if use_fast else None
+        use_fast = self.fast_inference and NumpyQNetwork.supports(self.q_net)
+        self._fast_q = NumpyQNetwork(self.q_net) if use_fast else None
+        self._fast_acting_q = self._fast_q
+        if use_fast and self.acting_q_net is not self.q_net:
+            self._fast_acting_q = NumpyQNetwork(self.acting_q_net)
         # For gradient clipping: walking the modules for them at each step costs ~25 µs
         self._policy_parameters = list(self.policy.parameters())
 
@@ -687,8 +694,7 @@ class MaskedDQN(DQN):
         device: th.device | str = "auto",
     ) -> None:
         super().set_parameters(load_path_or_dict, exact_match=exact_match, device=device)
-        if self._fast_q is not None:
-            self._fast_q.refresh()
+        self._refresh_fast_q()
 
     def load_replay_buffer(self, path: Any, truncate_last_traj: bool = True) -> None:
         super().load_replay_buffer(path, truncate_last_traj)
@@ -703,7 +709,17 @@ class MaskedDQN(DQN):
     def _excluded_save_params(self) -> list[str]:
         # The numpy mirror and the parameter list only refer to the policy's weights; both are
         # rebuilt on load
-        return [*super()._excluded_save_params(), "_fast_q", "_policy_parameters"]
+        return [
+            *super()._excluded_save_params(),
+            "_fast_q",
+            "_fast_acting_q",
+            "_policy_parameters",
+        ]
+
+    def _refresh_fast_q(self, only_copies: bool = False) -> None:
+        for fast in {id(f): f for f in (self._fast_q, self._fast_acting_q) if f}.values():
+            if not (only_copies and fast.views_parameters):
+                fast.refresh()
 
     def _setup_learn(
         self,
@@ -767,40 +783,52 @@ class MaskedDQN(DQN):
                 restrictions.set_allowed(i, mask)
 
     def _select_actions(
-        self, obs: np.ndarray, restrictions: ActionRestrictions, eps: float
+        self,
+        obs: np.ndarray,
+        restrictions: ActionRestrictions,
+        eps: float,
+        learned: bool = False,
     ) -> np.ndarray:
-        """ε-greedy on Q − P: random actions among the exploration mask, greedy among allowed ones."""
+        """ε-greedy on Q − P: random actions among the exploration mask, greedy among allowed ones
+        (of the learned weights if ``learned``, else of the acting network)."""
         n = obs.shape[0]
         if n == 1:
             # One env, the per-decision case: a scalar draw, no batch bookkeeping
             if eps > 0 and self._rng.random() < eps:
                 return np.array([restrictions.random_action(0, self._rng)])
-            return self._greedy_actions(obs, restrictions)
+            return self._greedy_actions(obs, restrictions, learned)
         explore = self._rng.random(n) < eps if eps > 0 else np.zeros(n, dtype=bool)
         actions = np.empty(n, dtype=np.int64)
         if not explore.all():
-            actions[:] = self._greedy_actions(obs, restrictions)
+            actions[:] = self._greedy_actions(obs, restrictions, learned)
         for i in np.flatnonzero(explore):
             actions[i] = restrictions.random_action(i, self._rng)
         return actions
 
-    def _greedy_actions(self, obs: np.ndarray, restrictions: ActionRestrictions) -> np.ndarray:
+    def _greedy_actions(
+        self, obs: np.ndarray, restrictions: ActionRestrictions, learned: bool = False
+    ) -> np.ndarray:
         """argmax of Q − P over the allowed actions, one per observation."""
         # Q − P already ranks restricted actions last unless Q spreads exceed the penalty;
         # the hard mask makes "never a disallowed action" hold regardless
-        fast_q = self._fast_q
-        scores = (fast_q(obs) if fast_q is not None else self._q_values(obs)) - restrictions.penalty
+        fast_q = self._fast_q if learned else self._fast_acting_q
+        scores = (
+            fast_q(obs) if fast_q is not None else self._q_values(obs, learned)
+        ) - restrictions.penalty
         scores = np.where(restrictions.allowed, scores, -np.inf)
         greedy = scores.argmax(axis=1)
         guard = self.rule_guard
         return greedy if guard is None else guard.choose(obs, scores, greedy)
 
-    def _q_values(self, obs: np.ndarray) -> np.ndarray:
-        """Q(s, ·; θ) for a batch of observations, as numpy."""
-        if self._fast_q is not None:
-            return self._fast_q(obs)
+    def _q_values(self, obs: np.ndarray, learned: bool = False) -> np.ndarray:
+        """Q(s, ·) of the acting network (of the learned weights if ``learned``) for a batch of
+        observations, as numpy."""
+        fast_q = self._fast_q if learned else self._fast_acting_q
+        if fast_q is not None:
+            return fast_q(obs)
+        net = self.q_net if learned else self.acting_q_net
         with th.no_grad():
-            return self.acting_q_net(th.as_tensor(obs, device=self.device)).cpu().numpy()
+            return net(th.as_tensor(obs, device=self.device)).cpu().numpy()
 
     def _sample_action(
         self,
@@ -819,7 +847,8 @@ class MaskedDQN(DQN):
         if share == 0.0:  # not guided, or no rule actions now: the study's choice
             if self._by_rule is not None:
                 self._by_rule[:] = False
-            actions = self._select_actions(obs, restrictions, eps)  # type: ignore[arg-type]
+            # Training explores with the learned weights; only acting outside it uses the average
+            actions = self._select_actions(obs, restrictions, eps, learned=True)  # type: ignore[arg-type]
             return actions, actions
         assert self._rule_actions is not None
         actions, self._by_rule = rule_guided_actions(
@@ -828,7 +857,7 @@ class MaskedDQN(DQN):
             share,
             self._rule_actions,
             restrictions,
-            lambda: self._greedy_actions(obs, restrictions),  # type: ignore[arg-type]
+            lambda: self._greedy_actions(obs, restrictions, learned=True),  # type: ignore[arg-type]
         )
         return actions, actions
 
@@ -1050,8 +1079,7 @@ class MaskedDQN(DQN):
             # from the initial weights the first learned actions would otherwise follow
             self._average_started = True
             polyak_update(self.q_net.parameters(), self.acting_q_net.parameters(), 1.0)
-        if self._fast_q is not None and not self._fast_q.views_parameters:
-            self._fast_q.refresh()
+        self._refresh_fast_q(only_copies=True)
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         self.logger.record("train/loss", _mean(losses))
         self.logger.record("train/q_max_mean", _mean(q_max))
