@@ -52,9 +52,10 @@ class AgentConfig(_Strict):
     )
     average_episodes: PositiveInt | None = Field(
         default=None,
-        description="dqn: act, validate and save with an exponential moving average of the "
-        "Q-network's weights over about this many episodes (weight averaging), so one late "
-        "update moves the greedy policy less; null: the latest weights, as in the study",
+        description="dqn: validate, save and act outside training (evaluate, guard, export, "
+        "serve) with an exponential moving average of the Q-network's weights over about this "
+        "many episodes (weight averaging), so one late update moves the greedy policy less; "
+        "training's own steps keep the learned weights; null: the latest weights, as in the study",
     )
     gamma: float = Field(default=0.99, gt=0, le=1)
     batch_size: PositiveInt = 64

@@ -707,7 +707,7 @@ class MaskedDQN(DQN):
         self.replay_buffer.gamma = self._duration_gamma()
 
     def _excluded_save_params(self) -> list[str]:
-        # The numpy mirror and the parameter list only refer to the policy's weights; both are
+        # The numpy mirrors and the parameter list only refer to the policy's weights; all are
         # rebuilt on load
         return [
             *super()._excluded_save_params(),
@@ -717,6 +717,8 @@ class MaskedDQN(DQN):
         ]
 
     def _refresh_fast_q(self, only_copies: bool = False) -> None:
+        """Re-bind the numpy mirrors to the weights (``only_copies``: those that hold a copy,
+        off the CPU; on it they view the weights and see in-place updates)."""
         for fast in {id(f): f for f in (self._fast_q, self._fast_acting_q) if f}.values():
             if not (only_copies and fast.views_parameters):
                 fast.refresh()
@@ -970,6 +972,7 @@ class MaskedDQN(DQN):
                 # Each episode end moves the average 1/N of the way, n_done times
                 tau = 1.0 - (1.0 - 1.0 / self.average_episodes) ** n_done
                 polyak_update(self.q_net.parameters(), self.acting_q_net.parameters(), tau)
+                self._refresh_fast_q(only_copies=True)
             if self.drive_exploration and self.exploration_decay is not None and n_done:
                 self.exploration_rate = max(
                     self.exploration_final_eps,
@@ -1075,8 +1078,8 @@ class MaskedDQN(DQN):
 
         self._n_updates += gradient_steps
         if self.average_episodes is not None and not self._average_started:
-            # The first training call holds the pre-training: start the average from it, not
-            # from the initial weights the first learned actions would otherwise follow
+            # The first training call holds the pre-training: the average starts from its
+            # weights, not from the untrained initial ones
             self._average_started = True
             polyak_update(self.q_net.parameters(), self.acting_q_net.parameters(), 1.0)
         self._refresh_fast_q(only_copies=True)
