@@ -723,7 +723,7 @@ def test_guided_run_resumes_from_its_checkpoint(tmp_path: Path, sarl: bool) -> N
     assert isinstance(final, MaskedDQN)
     assert final.rule_guidance == first.rule_guidance
     # The weight average is kept through the checkpoint, apart from the latest weights
-    assert final._average_started and final.average_episodes == 3
+    assert final._n_updates > 0 and final.average_episodes == 3
     assert not th.equal(final.acting_q_net.q_net[0].weight, final.q_net.q_net[0].weight)
     assert final.anneal_episodes == 4  # the raised budget stretches the learning rate's fall
     # The rule's clock goes on from the checkpoint's. A model is saved at an episode's end

@@ -77,11 +77,11 @@ def test_average_starts_at_the_first_training_call_then_moves_one_nth_per_episod
     )
     initial = _weights(model.acting_q_net)
     model.learn(50)  # the warm-up only: nothing trained, the average untouched
-    assert not model._average_started
+    assert model._n_updates == 0
     for a, b in zip(initial, _weights(model.acting_q_net), strict=True):
         np.testing.assert_array_equal(a, b)
     model.learn(300, reset_num_timesteps=False)
-    assert model._average_started and model._n_updates > 0
+    assert model._n_updates > 0
     assert any(
         not np.allclose(a, b)
         for a, b in zip(_weights(model.q_net), _weights(model.acting_q_net), strict=True)
@@ -107,7 +107,7 @@ def test_saved_model_keeps_both_networks_and_acts_alike(tmp_path: Path) -> None:
     model.learn(400)
     model.save(tmp_path / "m.zip")
     loaded = MaskedDQN.load(tmp_path / "m.zip")
-    assert loaded.average_episodes == 5 and loaded._average_started
+    assert loaded.average_episodes == 5 and loaded._n_updates > 0
     for mine, theirs in (
         (model.q_net, loaded.q_net),
         (model.acting_q_net, loaded.acting_q_net),

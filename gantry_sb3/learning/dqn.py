@@ -550,7 +550,6 @@ class MaskedDQN(DQN):
         self.learning_rate_final = learning_rate_final
         self.anneal_episodes = anneal_episodes
         self.average_episodes = average_episodes
-        self._average_started = False  # the average is set to the weights at the first train()
         self.rule_guidance = rule_guidance if rule_guidance is not None else RuleGuidance()
         # Episodes ended since training began: the clock of the rule share and the margin weight
         self._training_episodes = 0
@@ -719,7 +718,7 @@ class MaskedDQN(DQN):
     def _refresh_fast_q(self, only_copies: bool = False) -> None:
         """Re-bind the numpy mirrors to the weights (``only_copies``: those that hold a copy,
         off the CPU; on it they view the weights and see in-place updates)."""
-        for fast in {id(f): f for f in (self._fast_q, self._fast_acting_q) if f}.values():
+        for fast in {self._fast_q, self._fast_acting_q} - {None}:
             if not (only_copies and fast.views_parameters):
                 fast.refresh()
 
@@ -968,7 +967,8 @@ class MaskedDQN(DQN):
                 )
                 self._due_gradient_steps += int(due)
             self._due_gradient_steps += self.episode_end_gradient_steps * n_done
-            if self.average_episodes is not None and n_done and self._average_started:
+            # The average starts at the first training call (below), i.e. once updates exist
+            if self.average_episodes is not None and n_done and self._n_updates > 0:
                 # Each episode end moves the average 1/N of the way, n_done times
                 tau = 1.0 - (1.0 - 1.0 / self.average_episodes) ** n_done
                 polyak_update(self.q_net.parameters(), self.acting_q_net.parameters(), tau)
@@ -1076,12 +1076,11 @@ class MaskedDQN(DQN):
             th.nn.utils.clip_grad_norm_(self._policy_parameters, self.max_grad_norm)
             self.policy.optimizer.step()
 
-        self._n_updates += gradient_steps
-        if self.average_episodes is not None and not self._average_started:
+        if self.average_episodes is not None and self._n_updates == 0:
             # The first training call holds the pre-training: the average starts from its
             # weights, not from the untrained initial ones
-            self._average_started = True
             polyak_update(self.q_net.parameters(), self.acting_q_net.parameters(), 1.0)
+        self._n_updates += gradient_steps
         self._refresh_fast_q(only_copies=True)
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         self.logger.record("train/loss", _mean(losses))
