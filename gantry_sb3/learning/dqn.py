@@ -812,10 +812,7 @@ class MaskedDQN(DQN):
         """argmax of Q − P over the allowed actions, one per observation."""
         # Q − P already ranks restricted actions last unless Q spreads exceed the penalty;
         # the hard mask makes "never a disallowed action" hold regardless
-        fast_q = self._fast_q if learned else self._fast_acting_q
-        scores = (
-            fast_q(obs) if fast_q is not None else self._q_values(obs, learned)
-        ) - restrictions.penalty
+        scores = self._q_values(obs, learned) - restrictions.penalty
         scores = np.where(restrictions.allowed, scores, -np.inf)
         greedy = scores.argmax(axis=1)
         guard = self.rule_guard
