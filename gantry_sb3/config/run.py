@@ -77,6 +77,12 @@ class AgentConfig(_Strict):
     double_q: bool = Field(
         default=False, description="dqn: Double DQN targets with the penalty mask (not the study's)"
     )
+    munchausen_tau: PositiveFloat | None = Field(
+        default=None,
+        description="dqn: Munchausen-DQN targets at this softmax temperature (the paper's "
+        "0.03): a log-policy bonus that keeps successive greedy policies close; null: off, "
+        "as in the study; excludes double_q",
+    )
     guide_rule: Literal["none", "fifo", "heuristic", "auto"] = Field(
         default="none",
         description="dqn: a hand-written rule whose decisions guide learning (the env then asks "
@@ -149,6 +155,12 @@ class AgentConfig(_Strict):
             raise ValueError(f"learning_rate_final needs algo dqn, not {self.algo}")
         if self.average_episodes is not None and self.algo != "dqn":
             raise ValueError(f"average_episodes needs algo dqn, not {self.algo}")
+        if self.munchausen_tau is not None and self.algo != "dqn":
+            raise ValueError(f"munchausen_tau needs algo dqn, not {self.algo}")
+        if self.munchausen_tau is not None and self.double_q:
+            raise ValueError(
+                "munchausen_tau and double_q exclude each other (both replace the max)"
+            )
         return self
 
     @model_validator(mode="after")

@@ -461,6 +461,14 @@ class MaskedDQN(DQN):
         MLP on a Box observation (same actions as torch, several times faster per decision)
     :param double_q: Double DQN targets (the online network picks the next action, the target
         network values it), with the penalty on both; off by default, as in the study
+    :param munchausen_tau: Munchausen-DQN targets (Vieillard et al. 2020) at this softmax
+        temperature τ: the reward gains α · clip(τ log π(a|s), ``munchausen_clip``, 0) and the
+        max over s' becomes the soft value Σ π(a'|s') (Q − τ log π)(s', a'), π the softmax of
+        the target network's Q − P / τ (restricted actions get no weight). The log-policy
+        bonus is an implicit KL penalty between successive greedy policies, so one update
+        flips the policy less. None: off, as in the study; excludes ``double_q``
+    :param munchausen_alpha: α, the weight of the log-policy bonus (the paper's 0.9)
+    :param munchausen_clip: l₀, the lower clip of τ log π (the paper's −1)
     :param learning_rate_final: the learning rate falls linearly to this over
         ``anneal_episodes`` episodes of training (None: SB3's ``learning_rate`` schedule, which
         runs on timesteps, the study's constant)
@@ -499,6 +507,9 @@ class MaskedDQN(DQN):
         drive_exploration: bool = True,
         fast_inference: bool = True,
         double_q: bool = False,
+        munchausen_tau: float | None = None,
+        munchausen_alpha: float = 0.9,
+        munchausen_clip: float = -1.0,
         learning_rate_final: float | None = None,
         anneal_episodes: int | None = None,
         average_episodes: int | None = None,
@@ -520,6 +531,12 @@ class MaskedDQN(DQN):
             raise ValueError("learning_rate_final needs anneal_episodes >= 1")
         if average_episodes is not None and average_episodes < 1:
             raise ValueError("average_episodes must be at least 1")
+        if munchausen_tau is not None and not munchausen_tau > 0:
+            raise ValueError("munchausen_tau must be positive")
+        if munchausen_tau is not None and double_q:
+            raise ValueError(
+                "munchausen_tau and double_q exclude each other (both replace the max)"
+            )
         keeps = rule_guidance is not None and rule_guidance.keep_demonstrations
         if keeps and kwargs.get("optimize_memory_usage"):
             # There the last entry's next observation is written over the first entry
@@ -547,6 +564,9 @@ class MaskedDQN(DQN):
         self.drive_exploration = drive_exploration
         self.fast_inference = fast_inference
         self.double_q = double_q
+        self.munchausen_tau = munchausen_tau
+        self.munchausen_alpha = munchausen_alpha
+        self.munchausen_clip = munchausen_clip
         self.learning_rate_final = learning_rate_final
         self.anneal_episodes = anneal_episodes
         self.average_episodes = average_episodes
@@ -994,13 +1014,15 @@ class MaskedDQN(DQN):
         y = r + γ' · max_a [Q(s', a; θ⁻) − P(s', a)]: DQN's target with the penalty in the max;
         γ' is the sample's discount γ^d, or γ per step when the buffer gives none (as in DQN).
         With ``double_q`` the max becomes Q(s', a*; θ⁻) − P(s', a*), a* = argmax_a [Q(s', a; θ)
-        − P(s', a)].
+        − P(s', a)]; with ``munchausen_tau``, Munchausen's target (see the class).
         """
         discounts = replay_data.discounts if replay_data.discounts is not None else self.gamma
         with th.no_grad():
             next_q_values = (
                 self.q_net_target(replay_data.next_observations) - replay_data.next_penalties
             )
+            if self.munchausen_tau is not None:
+                return self._munchausen_target(replay_data, next_q_values, discounts)
             if self.double_q:
                 # Double DQN: the online network picks a*, the target network values it; both
                 # on Q − P, so a restricted action is never the one bootstrapped from.
@@ -1012,6 +1034,24 @@ class MaskedDQN(DQN):
             # th.rsub: 1 − dones without Tensor.__rsub__'s Python wrapper (~4 µs)
             not_done = th.rsub(replay_data.dones, 1)
             return replay_data.rewards + not_done * discounts * next_q_values
+
+    def _munchausen_target(
+        self,
+        replay_data: MaskedReplayBufferSamples,
+        next_q_values: th.Tensor,
+        discounts: th.Tensor | float,
+    ) -> th.Tensor:
+        """y = r + α·clip(τ log π(a|s), l₀, 0) + γ' Σ_a' π(a'|s') [Q − P − τ log π](s', a'),
+        π = softmax((Q(·; θ⁻) − P) / τ): the penalty sends a restricted action's weight to 0."""
+        tau = self.munchausen_tau
+        assert tau is not None
+        next_log_pi = th.log_softmax(next_q_values / tau, dim=1)
+        soft_value = (next_log_pi.exp() * (next_q_values - tau * next_log_pi)).sum(1, keepdim=True)
+        q_values = self.q_net_target(replay_data.observations) - replay_data.penalties
+        log_pi = th.log_softmax(q_values / tau, dim=1).gather(1, replay_data.actions.long())
+        bonus = self.munchausen_alpha * (tau * log_pi).clamp(self.munchausen_clip, 0.0)
+        not_done = th.rsub(replay_data.dones, 1)
+        return replay_data.rewards + bonus + not_done * discounts * soft_value
 
     def current_learning_rate(self) -> float:
         """The learning rate of the next update: ``learning_rate_final`` reached linearly after

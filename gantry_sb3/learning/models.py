@@ -70,6 +70,7 @@ def build_model(
             exploration_decay=agent.epsilon_decay,
             fast_inference=agent.fast_inference,
             double_q=agent.double_q,
+            munchausen_tau=agent.munchausen_tau,
             learning_rate_final=agent.learning_rate_final,
             anneal_episodes=episodes,
             average_episodes=agent.average_episodes,
