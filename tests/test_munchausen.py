@@ -20,20 +20,13 @@ from test_dqn import (
     G,
     RandomMaskEnv,
     WorkedExampleEnv,
+    _constant_target_net,
     masked_dqn,
 )
 
 from gantry_sb3.config import ConfigError, load_run_config
 from gantry_sb3.learning.dqn import SB3_SCHEDULES, MaskedDQN, MaskedReplayBufferSamples
 from gantry_sb3.learning.models import build_model
-
-
-def _constant_target_net(model: MaskedDQN, values: list[float]) -> None:
-    """Q(s, ·; θ⁻) = values for every s."""
-    last = model.q_net_target.q_net[-1]
-    with th.no_grad():
-        last.weight.zero_()
-        last.bias.copy_(th.tensor(values))
 
 
 def _batch(actions: list[int], penalties: list[list[float]], next_penalties: list[list[float]]):
