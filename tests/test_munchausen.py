@@ -81,6 +81,20 @@ def test_small_temperature_gives_the_masked_max_target() -> None:
     assert model._td_target(barred).item() == pytest.approx(0.5 - 0.9 + 0.9 * 5.0, abs=1e-4)
 
 
+def test_dqn_targets_until_the_start_episode() -> None:
+    model = masked_dqn(
+        WorkedExampleEnv(), gamma=0.9, munchausen_tau=1.0, munchausen_start_episodes=5
+    )
+    _constant_target_net(model, [5.0, 1.0, 3.0])
+    free = [0.0, 0.0, 0.0]
+    batch = _batch([2], [free], [free])
+    model._training_episodes = 4
+    assert model._td_target(batch).item() == pytest.approx(0.5 + 0.9 * 5.0)  # the masked max
+    model._training_episodes = 5
+    q = np.array([5.0, 1.0, 3.0])
+    assert model._td_target(batch).item() == pytest.approx(0.5 - 0.9 + 0.9 * _logsumexp(q))
+
+
 def test_learns_the_worked_example_with_a_wider_action_gap(tmp_path: Path) -> None:
     """The study's example with −1 on the second drive: greedy values as DQN's, and the other
     drive lower by α·|l₀| (its τ log π is below l₀ at the fixed point), Munchausen's wider gap."""
@@ -114,10 +128,23 @@ def test_config_builds_and_checks_munchausen() -> None:
         agent, DummyVecEnv([lambda: RandomMaskEnv()]), penalty=100.0, seed=0, tensorboard_log=None
     )
     assert isinstance(built, MaskedDQN) and built.munchausen_tau == 0.03
+    assert built.munchausen_start_episodes == 0
+    late = agent.model_copy(update={"munchausen_start": 0.5})
+    built = build_model(
+        late,
+        DummyVecEnv([lambda: RandomMaskEnv()]),
+        penalty=100.0,
+        seed=0,
+        tensorboard_log=None,
+        episodes=1200,
+    )
+    assert isinstance(built, MaskedDQN) and built.munchausen_start_episodes == 600
     bad: list[tuple[dict[str, Any], str]] = [
         ({"munchausen_tau": 0}, "munchausen_tau"),
         ({"munchausen_tau": 0.03, "algo": "sb3-dqn"}, "munchausen_tau needs algo dqn"),
         ({"munchausen_tau": 0.03, "double_q": True}, "exclude each other"),
+        ({"munchausen_start": 0.5}, "munchausen_start needs munchausen_tau"),
+        ({"munchausen_tau": 0.03, "munchausen_start": 1.0}, "munchausen_start"),
     ]
     for override, message in bad:
         with pytest.raises(ConfigError, match=message) as err:

@@ -83,6 +83,13 @@ class AgentConfig(_Strict):
         "0.03): a log-policy bonus that keeps successive greedy policies close; null: off, "
         "as in the study; excludes double_q",
     )
+    munchausen_start: float = Field(
+        default=0.0,
+        ge=0,
+        lt=1,
+        description="with munchausen_tau: the share of training.episodes trained with DQN's "
+        "targets before Munchausen's set in (0: from the start)",
+    )
     guide_rule: Literal["none", "fifo", "heuristic", "auto"] = Field(
         default="none",
         description="dqn: a hand-written rule whose decisions guide learning (the env then asks "
@@ -157,6 +164,8 @@ class AgentConfig(_Strict):
             raise ValueError(f"average_episodes needs algo dqn, not {self.algo}")
         if self.munchausen_tau is not None and self.algo != "dqn":
             raise ValueError(f"munchausen_tau needs algo dqn, not {self.algo}")
+        if self.munchausen_start > 0 and self.munchausen_tau is None:
+            raise ValueError("munchausen_start needs munchausen_tau")
         if self.munchausen_tau is not None and self.double_q:
             raise ValueError(
                 "munchausen_tau and double_q exclude each other (both replace the max)"

@@ -469,6 +469,9 @@ class MaskedDQN(DQN):
         flips the policy less. None: off, as in the study; excludes ``double_q``
     :param munchausen_alpha: α, the weight of the log-policy bonus (the paper's 0.9)
     :param munchausen_clip: l₀, the lower clip of τ log π (the paper's −1)
+    :param munchausen_start_episodes: DQN's (masked max) targets until this many training
+        episodes have ended, Munchausen's from then on: learning moves freely first and is held
+        steadier later (0: from the start)
     :param learning_rate_final: the learning rate falls linearly to this over
         ``anneal_episodes`` episodes of training (None: SB3's ``learning_rate`` schedule, which
         runs on timesteps, the study's constant)
@@ -510,6 +513,7 @@ class MaskedDQN(DQN):
         munchausen_tau: float | None = None,
         munchausen_alpha: float = 0.9,
         munchausen_clip: float = -1.0,
+        munchausen_start_episodes: int = 0,
         learning_rate_final: float | None = None,
         anneal_episodes: int | None = None,
         average_episodes: int | None = None,
@@ -533,6 +537,8 @@ class MaskedDQN(DQN):
             raise ValueError("average_episodes must be at least 1")
         if munchausen_tau is not None and not munchausen_tau > 0:
             raise ValueError("munchausen_tau must be positive")
+        if munchausen_start_episodes < 0:
+            raise ValueError("munchausen_start_episodes must be at least 0")
         if munchausen_tau is not None and double_q:
             raise ValueError(
                 "munchausen_tau and double_q exclude each other (both replace the max)"
@@ -567,6 +573,7 @@ class MaskedDQN(DQN):
         self.munchausen_tau = munchausen_tau
         self.munchausen_alpha = munchausen_alpha
         self.munchausen_clip = munchausen_clip
+        self.munchausen_start_episodes = munchausen_start_episodes
         self.learning_rate_final = learning_rate_final
         self.anneal_episodes = anneal_episodes
         self.average_episodes = average_episodes
@@ -1021,7 +1028,10 @@ class MaskedDQN(DQN):
             next_q_values = (
                 self.q_net_target(replay_data.next_observations) - replay_data.next_penalties
             )
-            if self.munchausen_tau is not None:
+            if (
+                self.munchausen_tau is not None
+                and self._training_episodes >= self.munchausen_start_episodes
+            ):
                 return self._munchausen_target(replay_data, next_q_values, discounts)
             if self.double_q:
                 # Double DQN: the online network picks a*, the target network values it; both

@@ -55,6 +55,8 @@ def build_model(
         "policy_kwargs": policy_kwargs,
     }
     if agent.algo == "dqn":
+        if agent.munchausen_start > 0 and not episodes:
+            raise ValueError("munchausen_start needs the run's episodes")
         study_cadence = agent.gradient_step_prob is not None
         return MaskedDQN(
             "MlpPolicy",
@@ -71,6 +73,7 @@ def build_model(
             fast_inference=agent.fast_inference,
             double_q=agent.double_q,
             munchausen_tau=agent.munchausen_tau,
+            munchausen_start_episodes=round(agent.munchausen_start * (episodes or 0)),
             learning_rate_final=agent.learning_rate_final,
             anneal_episodes=episodes,
             average_episodes=agent.average_episodes,
