@@ -464,7 +464,7 @@ class MaskedDQN(DQN):
     :param munchausen_tau: Munchausen-DQN targets (Vieillard et al. 2020) at this softmax
         temperature τ: the reward gains α · clip(τ log π(a|s), ``munchausen_clip``, 0) and the
         max over s' becomes the soft value Σ π(a'|s') (Q − τ log π)(s', a'), π the softmax of
-        the target network's Q − P / τ (restricted actions get no weight). The log-policy
+        the target network's (Q − P) / τ (restricted actions get no weight). The log-policy
         bonus is an implicit KL penalty between successive greedy policies, so one update
         flips the policy less. None: off, as in the study; excludes ``double_q``
     :param munchausen_alpha: α, the weight of the log-policy bonus (the paper's 0.9)
