@@ -1,5 +1,6 @@
 """MaskedDQN's Munchausen targets (``munchausen_tau``): the worked target, its limit at a small
-temperature, the penalty mask in the softmax, learning with it, and the config's checks."""
+temperature, the penalty mask in the softmax, the start mid-run (``munchausen_start``), learning
+with it, and the config's checks."""
 
 from __future__ import annotations
 
