@@ -1028,12 +1028,14 @@ class MaskedDQN(DQN):
             next_q_values = (
                 self.q_net_target(replay_data.next_observations) - replay_data.next_penalties
             )
+            rewards = replay_data.rewards
             if (
                 self.munchausen_tau is not None
                 and self._training_episodes >= self.munchausen_start_episodes
             ):
-                return self._munchausen_target(replay_data, next_q_values, discounts)
-            if self.double_q:
+                bonus, next_q_values = self._munchausen_terms(replay_data, next_q_values)
+                rewards = rewards + bonus
+            elif self.double_q:
                 # Double DQN: the online network picks a*, the target network values it; both
                 # on Q − P, so a restricted action is never the one bootstrapped from.
                 online = self.q_net(replay_data.next_observations) - replay_data.next_penalties
@@ -1043,16 +1045,14 @@ class MaskedDQN(DQN):
                 next_q_values = next_q_values.amax(dim=1, keepdim=True)
             # th.rsub: 1 − dones without Tensor.__rsub__'s Python wrapper (~4 µs)
             not_done = th.rsub(replay_data.dones, 1)
-            return replay_data.rewards + not_done * discounts * next_q_values
+            return rewards + not_done * discounts * next_q_values
 
-    def _munchausen_target(
-        self,
-        replay_data: MaskedReplayBufferSamples,
-        next_q_values: th.Tensor,
-        discounts: th.Tensor | float,
-    ) -> th.Tensor:
-        """y = r + α·clip(τ log π(a|s), l₀, 0) + γ' Σ_a' π(a'|s') [Q − P − τ log π](s', a'),
-        π = softmax((Q(·; θ⁻) − P) / τ): the penalty sends a restricted action's weight to 0."""
+    def _munchausen_terms(
+        self, replay_data: MaskedReplayBufferSamples, next_q_values: th.Tensor
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """Munchausen's bonus α·clip(τ log π(a|s), l₀, 0) and soft value Σ_a' π(a'|s') [Q − P −
+        τ log π](s', a'), π = softmax((Q(·; θ⁻) − P) / τ): the penalty sends a restricted
+        action's weight to 0. The target is then y = r + bonus + γ' · soft value."""
         tau = self.munchausen_tau
         assert tau is not None
         next_log_pi = th.log_softmax(next_q_values / tau, dim=1)
@@ -1060,8 +1060,7 @@ class MaskedDQN(DQN):
         q_values = self.q_net_target(replay_data.observations) - replay_data.penalties
         log_pi = th.log_softmax(q_values / tau, dim=1).gather(1, replay_data.actions.long())
         bonus = self.munchausen_alpha * (tau * log_pi).clamp(self.munchausen_clip, 0.0)
-        not_done = th.rsub(replay_data.dones, 1)
-        return replay_data.rewards + bonus + not_done * discounts * soft_value
+        return bonus, soft_value
 
     def current_learning_rate(self) -> float:
         """The learning rate of the next update: ``learning_rate_final`` reached linearly after
