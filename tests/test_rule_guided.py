@@ -682,6 +682,8 @@ def test_config_options_are_documented() -> None:
         "rule_guard",
         "learning_rate_final",
         "average_episodes",
+        "munchausen_tau",
+        "munchausen_start",
     ):
         assert fields[name].description, name
 
@@ -705,6 +707,8 @@ def test_guided_run_resumes_from_its_checkpoint(tmp_path: Path, sarl: bool) -> N
         "margin_loss_weight": 1.0,
         "learning_rate_final": 1e-4,
         "average_episodes": 3,
+        "munchausen_tau": 0.03,
+        "munchausen_start": 0.5,
     }
     training = {"episodes": 2, "checkpoint_every": 1, "save_replay": True, "sarl": sarl}
     cfg = load_run_config(
@@ -717,6 +721,7 @@ def test_guided_run_resumes_from_its_checkpoint(tmp_path: Path, sarl: bool) -> N
     first = load_model("dqn", run.model_path(0, "checkpoint"))
     assert isinstance(first, MaskedDQN) and first.rule_guidance.share == 0.5
     assert first.anneal_episodes == 2
+    assert first.munchausen_start_episodes == 1
     more = cfg.model_copy(update={"training": cfg.training.model_copy(update={"episodes": 4})})
     Trainer(more, run, resume=True).run()
     final = load_model("dqn", run.model_path(0, "final"))
@@ -726,6 +731,7 @@ def test_guided_run_resumes_from_its_checkpoint(tmp_path: Path, sarl: bool) -> N
     assert final._n_updates > 0 and final.average_episodes == 3
     assert not th.equal(final.acting_q_net.q_net[0].weight, final.q_net.q_net[0].weight)
     assert final.anneal_episodes == 4  # the raised budget stretches the learning rate's fall
+    assert final.munchausen_start_episodes == 2  # and moves Munchausen's start with it
     # The rule's clock goes on from the checkpoint's. A model is saved at an episode's end
     # before it counts that episode (SB3 calls back first), as for ε: +1 or +2 after 2 episodes.
     assert first._training_episodes + 1 <= final._training_episodes <= first._training_episodes + 2

@@ -117,6 +117,11 @@ class Trainer:
                 model = load_model(cfg.agent.algo, path, env=env)
                 if hasattr(model, "anneal_episodes") and model.learning_rate_final is not None:
                     model.anneal_episodes = cfg.training.episodes  # a raised budget stretches it
+                if getattr(model, "munchausen_tau", None) is not None:
+                    # munchausen_start is a share of the budget: a raised budget moves its start
+                    model.munchausen_start_episodes = round(
+                        cfg.agent.munchausen_start * cfg.training.episodes
+                    )
                 path = self.checkpoint.replay_path(i)
                 if path.is_file() and hasattr(model, "load_replay_buffer"):
                     model.load_replay_buffer(path)
