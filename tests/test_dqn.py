@@ -4,6 +4,7 @@ the numpy fast path, own generators, cadence and ε schedule, save/load, SB3 com
 from __future__ import annotations
 
 import csv
+import itertools
 import threading
 from pathlib import Path
 from typing import Any, ClassVar
@@ -573,6 +574,34 @@ def test_study_cadence_and_epsilon_decay() -> None:
     assert 270 <= model._n_updates <= 330
     assert syncs == list(range(100, 2_101, 100))  # every 10 episodes (of 210)
     assert model.exploration_rate == pytest.approx(0.99311**200)  # no decay before training began
+
+
+def test_target_interval_rises_over_the_run(tmp_path: Path) -> None:
+    # 10-step episodes, 10 of warm-up, then 200 of training over which the interval goes 2 -> 20
+    model = masked_dqn(
+        RandomMaskEnv(episode_length=(10, 10), terminate=False),
+        learning_starts=100,
+        target_update_episodes=2,
+        target_update_episodes_final=20,
+        anneal_episodes=200,
+    )
+    syncs = _count_syncs(model)
+    assert model.target_update_interval_now() == 2
+    model.learn(2_100)
+    episodes = [step // 10 for step in syncs]
+    gaps = np.diff([0, *episodes])
+    # Each gap is the interval due at the sync: it never falls, starts at 2 and ends at 20
+    assert gaps[0] == 2 and all(a <= b for a, b in itertools.pairwise(gaps))
+    assert gaps[-1] >= 19 and model.target_update_interval_now() == 20
+    assert 15 < len(syncs) < 40  # a fixed 2 would give 105 syncs, a fixed 20 ten
+    model.save(tmp_path / "model.zip")
+    loaded = MaskedDQN.load(tmp_path / "model.zip")
+    assert loaded.target_update_episodes_final == 20
+    assert loaded._last_target_sync == model._last_target_sync == episodes[-1]
+    with pytest.raises(ValueError, match="needs anneal_episodes"):
+        masked_dqn(RandomMaskEnv(), target_update_episodes_final=20)
+    with pytest.raises(ValueError, match="needs target_update_episodes"):
+        masked_dqn(RandomMaskEnv(), target_update_episodes=None, target_update_episodes_final=20)
 
 
 def test_deterministic_cadence_every_20_steps() -> None:

@@ -684,6 +684,7 @@ def test_config_options_are_documented() -> None:
         "average_episodes",
         "munchausen_tau",
         "munchausen_start",
+        "target_update_final",
     ):
         assert fields[name].description, name
 

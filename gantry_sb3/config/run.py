@@ -73,6 +73,13 @@ class AgentConfig(_Strict):
     )
     train_freq: PositiveInt = 20
     target_update_episodes: PositiveInt = 10
+    target_update_final: PositiveInt | None = Field(
+        default=None,
+        description="dqn: the target network's sync interval moves linearly from "
+        "target_update_episodes to this many episodes over training.episodes episodes of "
+        "training, so a rising interval holds the targets steadier late in the run; null: "
+        "fixed, as in the study",
+    )
     fast_inference: bool = True
     double_q: bool = Field(
         default=False, description="dqn: Double DQN targets with the penalty mask (not the study's)"
@@ -160,6 +167,8 @@ class AgentConfig(_Strict):
         # Only MaskedDQN counts training episodes, which the fall runs over.
         if self.learning_rate_final is not None and self.algo != "dqn":
             raise ValueError(f"learning_rate_final needs algo dqn, not {self.algo}")
+        if self.target_update_final is not None and self.algo != "dqn":
+            raise ValueError(f"target_update_final needs algo dqn, not {self.algo}")
         if self.average_episodes is not None and self.algo != "dqn":
             raise ValueError(f"average_episodes needs algo dqn, not {self.algo}")
         if self.munchausen_tau is not None and self.algo != "dqn":

@@ -449,6 +449,10 @@ class MaskedDQN(DQN):
         done after the rollout in which the episode ended
     :param target_update_episodes: sync the target network every this many episodes (study: 10);
         None: every ``target_update_interval`` steps as in SB3
+    :param target_update_episodes_final: the sync interval moves linearly from
+        ``target_update_episodes`` to this over ``anneal_episodes`` episodes of training (a
+        sync comes once that many episodes have ended since the last), so a rising interval
+        holds the targets steadier late in the run than early; None: fixed, as in the study
     :param exploration_decay: λ: once training has begun (``num_timesteps > learning_starts``),
         ε is multiplied by λ at each episode end, floored at ``exploration_final_eps``
         (0.99311 takes 1 to 0.001 in 1000 episodes); None: SB3's linear schedule over
@@ -505,6 +509,7 @@ class MaskedDQN(DQN):
         gradient_step_prob: float | None = 0.05,
         episode_end_gradient_steps: int = 1,
         target_update_episodes: int | None = 10,
+        target_update_episodes_final: int | None = None,
         exploration_decay: float | None = 0.99311,
         epsilon: SharedEpsilon | None = None,
         drive_exploration: bool = True,
@@ -535,6 +540,13 @@ class MaskedDQN(DQN):
             raise ValueError("learning_rate_final needs anneal_episodes >= 1")
         if average_episodes is not None and average_episodes < 1:
             raise ValueError("average_episodes must be at least 1")
+        if target_update_episodes_final is not None:
+            if target_update_episodes is None or target_update_episodes_final < 1:
+                raise ValueError(
+                    "target_update_episodes_final needs target_update_episodes and must be >= 1"
+                )
+            if anneal_episodes is None or anneal_episodes < 1:
+                raise ValueError("target_update_episodes_final needs anneal_episodes >= 1")
         if munchausen_tau is not None and not munchausen_tau > 0:
             raise ValueError("munchausen_tau must be positive")
         if munchausen_start_episodes < 0:
@@ -566,6 +578,9 @@ class MaskedDQN(DQN):
         self.gradient_step_prob = gradient_step_prob
         self.episode_end_gradient_steps = episode_end_gradient_steps
         self.target_update_episodes = target_update_episodes
+        self.target_update_episodes_final = target_update_episodes_final
+        # The episode count (``_n_episodes``) at the last sync of a scheduled interval
+        self._last_target_sync = 0
         self.exploration_decay = exploration_decay
         self.drive_exploration = drive_exploration
         self.fast_inference = fast_inference
@@ -966,7 +981,11 @@ class MaskedDQN(DQN):
                 self._sync_target()
         elif n_done:
             before, self._n_episodes = self._n_episodes, self._n_episodes + n_done
-            if (
+            if self.target_update_episodes_final is not None:
+                if self._n_episodes - self._last_target_sync >= self.target_update_interval_now():
+                    self._last_target_sync = self._n_episodes
+                    self._sync_target()
+            elif (
                 self._n_episodes // self.target_update_episodes
                 > before // self.target_update_episodes
             ):
@@ -1061,6 +1080,17 @@ class MaskedDQN(DQN):
         log_pi = th.log_softmax(q_values / tau, dim=1).gather(1, replay_data.actions.long())
         bonus = self.munchausen_alpha * (tau * log_pi).clamp(self.munchausen_clip, 0.0)
         return bonus, soft_value
+
+    def target_update_interval_now(self) -> int:
+        """Episodes between target syncs now: ``target_update_episodes``, moving linearly to
+        ``target_update_episodes_final`` over ``anneal_episodes`` episodes of training."""
+        start = self.target_update_episodes
+        assert start is not None
+        final = self.target_update_episodes_final
+        if final is None or self.anneal_episodes is None:
+            return start
+        done = min(self._training_episodes / self.anneal_episodes, 1.0)
+        return round(start + (final - start) * done)
 
     def current_learning_rate(self) -> float:
         """The learning rate of the next update: ``learning_rate_final`` reached linearly after

@@ -40,7 +40,8 @@ def build_model(
     episodes: int | None = None,
 ) -> BaseAlgorithm:
     """A fresh model for one agent; every hyperparameter comes from ``agent``, and ``episodes``
-    (the run's budget) times ``agent.learning_rate_final``'s fall."""
+    (the run's budget) times ``agent.learning_rate_final``'s fall and
+    ``agent.target_update_final``'s change."""
     tb = str(tensorboard_log) if tensorboard_log is not None else None
     policy_kwargs: dict[str, Any] = {"net_arch": list(agent.net_arch)}
     common = {"seed": seed, "tensorboard_log": tb, "device": "cpu", "verbose": 0}
@@ -69,6 +70,7 @@ def build_model(
             else duration_discount,
             gradient_step_prob=agent.gradient_step_prob,
             target_update_episodes=agent.target_update_episodes,
+            target_update_episodes_final=agent.target_update_final,
             exploration_decay=agent.epsilon_decay,
             fast_inference=agent.fast_inference,
             double_q=agent.double_q,

@@ -115,7 +115,10 @@ class Trainer:
             path = self.checkpoint.model_path(i)
             try:
                 model = load_model(cfg.agent.algo, path, env=env)
-                if hasattr(model, "anneal_episodes") and model.learning_rate_final is not None:
+                if hasattr(model, "anneal_episodes") and (
+                    model.learning_rate_final is not None
+                    or getattr(model, "target_update_episodes_final", None) is not None
+                ):
                     model.anneal_episodes = cfg.training.episodes  # a raised budget stretches it
                 if getattr(model, "munchausen_tau", None) is not None:
                     # munchausen_start is a share of the budget: a raised budget moves its start
