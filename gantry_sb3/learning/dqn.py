@@ -1085,7 +1085,8 @@ class MaskedDQN(DQN):
         """Episodes between target syncs now: ``target_update_episodes``, moving linearly to
         ``target_update_episodes_final`` over ``anneal_episodes`` episodes of training."""
         start = self.target_update_episodes
-        assert start is not None
+        if start is None:
+            raise ValueError("this model syncs every target_update_interval steps, not episodes")
         final = self.target_update_episodes_final
         if final is None or self.anneal_episodes is None:
             return start
