@@ -1090,16 +1090,20 @@ class MaskedDQN(DQN):
         final = self.target_update_episodes_final
         if final is None or self.anneal_episodes is None:
             return start
-        done = min(self._training_episodes / self.anneal_episodes, 1.0)
-        return round(start + (final - start) * done)
+        return round(start + (final - start) * self._budget_done(self.anneal_episodes))
+
+    def _budget_done(self, anneal_episodes: int) -> float:
+        """The share of the budget's training episodes that have ended, at most 1: the clock of
+        the schedules that run over the budget (learn() runs on an unbounded step budget, so
+        SB3's own progress stays at 1)."""
+        return min(self._training_episodes / anneal_episodes, 1.0)
 
     def current_learning_rate(self) -> float:
         """The learning rate of the next update: ``learning_rate_final`` reached linearly after
         ``anneal_episodes`` episodes of training, else SB3's schedule."""
         if self.learning_rate_final is None or self.anneal_episodes is None:
             return float(self.lr_schedule(self._current_progress_remaining))
-        # The episode clock: learn() runs on an unbounded step budget, so SB3's progress is 1
-        left = max(1.0 - self._training_episodes / self.anneal_episodes, 0.0)
+        left = 1.0 - self._budget_done(self.anneal_episodes)
         start = float(self.lr_schedule(1.0))
         return self.learning_rate_final + (start - self.learning_rate_final) * left
 

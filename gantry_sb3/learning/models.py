@@ -75,7 +75,7 @@ def build_model(
             fast_inference=agent.fast_inference,
             double_q=agent.double_q,
             munchausen_tau=agent.munchausen_tau,
-            munchausen_start_episodes=round(agent.munchausen_start * (episodes or 0)),
+            munchausen_start_episodes=munchausen_start_episodes(agent, episodes),
             learning_rate_final=agent.learning_rate_final,
             anneal_episodes=episodes,
             average_episodes=agent.average_episodes,
@@ -105,6 +105,20 @@ def build_model(
         policy_kwargs=policy_kwargs,
         **common,
     )
+
+
+def munchausen_start_episodes(agent: AgentConfig, episodes: int | None) -> int:
+    """``agent.munchausen_start``, a share of the run's budget, in training episodes."""
+    return round(agent.munchausen_start * (episodes or 0))
+
+
+def fit_to_budget(model: BaseAlgorithm, agent: AgentConfig, episodes: int) -> None:
+    """Move a loaded model's schedules that run over the budget (the learning rate's fall, the
+    target interval's change, Munchausen's start) to ``episodes``: a resumed run with a raised
+    budget stretches them as a fresh model of that budget would have them."""
+    if isinstance(model, MaskedDQN):
+        model.anneal_episodes = episodes
+        model.munchausen_start_episodes = munchausen_start_episodes(agent, episodes)
 
 
 def rule_guidance(agent: AgentConfig) -> RuleGuidance | None:

@@ -37,7 +37,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from gantry_sb3.config.files import ConfigError
 from gantry_sb3.config.run import RunConfig
-from gantry_sb3.learning.models import build_model, load_model
+from gantry_sb3.learning.models import build_model, fit_to_budget, load_model
 from gantry_sb3.learning.players import ModelCoPlayer
 from gantry_sb3.learning.recorder import AgentEpisodeCallback, EpisodeRecorder
 from gantry_sb3.learning.rundir import (
@@ -115,16 +115,7 @@ class Trainer:
             path = self.checkpoint.model_path(i)
             try:
                 model = load_model(cfg.agent.algo, path, env=env)
-                if hasattr(model, "anneal_episodes") and (
-                    model.learning_rate_final is not None
-                    or getattr(model, "target_update_episodes_final", None) is not None
-                ):
-                    model.anneal_episodes = cfg.training.episodes  # a raised budget stretches it
-                if getattr(model, "munchausen_tau", None) is not None:
-                    # munchausen_start is a share of the budget: a raised budget moves its start
-                    model.munchausen_start_episodes = round(
-                        cfg.agent.munchausen_start * cfg.training.episodes
-                    )
+                fit_to_budget(model, cfg.agent, cfg.training.episodes)
                 path = self.checkpoint.replay_path(i)
                 if path.is_file() and hasattr(model, "load_replay_buffer"):
                     model.load_replay_buffer(path)
