@@ -539,6 +539,49 @@ def test_rewards_on_a_scripted_episode(function: str) -> None:
     assert counts[RewardType.INVALID] == 0
 
 
+def line_share_rewards(share: float) -> tuple[list[list[float]], int]:
+    """Two views of the three-loader line by FIFO's decisions, loader 2 a co-player: rewards."""
+    env = EnvConfig(episode_minutes=30, rewards=RewardConfig(line_share=share))
+    shared = SharedLine(preset("three-loaders-4x2"), env, seed=5)
+    views = [AgentView(shared, i) for i in range(2)]
+    script = FifoController()  # one for both views (one thread runs at a time): shared jobs
+    rewards: list[list[float]] = [[], []]
+
+    def agent(i: int) -> None:
+        view = views[i]
+        view.reset()
+        if i == 0:
+            script.reset(shared.line)
+        while True:
+            _, r, _, trunc, _ = view.step(view.actions.to_local(script.decide(shared.line, i)))
+            rewards[i].append(r)
+            if trunc:
+                return
+
+    run_threads(shared, [lambda: agent(0), lambda: agent(1)], timeout=60)
+    return rewards, shared.line.finished
+
+
+def test_line_share_pays_the_lines_output() -> None:
+    """Share 1: each loader earns 5 per workpiece the line delivered during its steps (the
+    co-player's deliveries too: the views never deliver); 0.5 mixes the two rewards step by step.
+    """
+    own, finished = line_share_rewards(0.0)
+    line, finished_1 = line_share_rewards(1.0)
+    half, _ = line_share_rewards(0.5)
+    assert finished == finished_1 > 0  # rewards do not change what the line does
+    for i in range(2):
+        assert len(own[i]) == len(line[i]) == len(half[i])
+        assert sum(line[i]) == 5.0 * finished  # the final, cut-off step included
+        assert all(r % 5 == 0 and r >= 0 for r in line[i])
+        assert own[i] != line[i]
+        assert half[i] == pytest.approx([0.5 * a + 0.5 * b for a, b in zip(own[i], line[i])])
+    with pytest.raises(ValueError, match="needs the line"):
+        RewardCalculator(RewardConfig(line_share=0.5), n_steps=3, n_loaders=1)
+    with pytest.raises(ValueError, match="less than or equal to 1"):
+        RewardConfig(line_share=1.5)
+
+
 # ---------------------------------------------------------------------------- views and spaces
 @pytest.mark.parametrize("name", PRESETS)
 def test_check_env_every_preset_and_loader(name: str) -> None:

@@ -104,10 +104,14 @@ class AgentView(gym.Env):
             info = decision.advise(decision.request_info(c.step_seconds, c))
             return obs, reward, False, False, info
         # Episode end (or stop). An action that completed exactly at the end keeps its reward;
-        # one still running is unfinished and earns nothing.
+        # one still running is unfinished and earns nothing of its own (a line share still
+        # counts what the line delivered during the step).
         self._in_episode = False
-        done = None if shared.stopped else line.pending_completion(i)
-        reward = self._rewards.reward(i, done) if done is not None else 0.0
+        if shared.stopped:
+            done, reward = None, 0.0
+        else:
+            done = line.pending_completion(i)
+            reward = self._rewards.reward(i, done)
         return decision.observe(), reward, False, True, self._end_info(done)
 
     @property

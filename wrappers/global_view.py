@@ -63,7 +63,7 @@ class GlobalView(gym.Env):
         self.line = line = make_line(line_config, seed)
         self.end_time = cfg.episode_seconds
         self.episode = Episode(line, self.end_time)  # no players: every request is the agent's
-        self.rewards = RewardCalculator(cfg.rewards, line.n_steps, line.n_loaders)
+        self.rewards = RewardCalculator(cfg.rewards, line.n_steps, line.n_loaders, line)
         self.decision = GlobalDecision(line, cfg)
         self.decision.rule = rule
         self.observation_space = self.decision.space
@@ -113,12 +113,10 @@ class GlobalView(gym.Env):
             "throughput_per_hour": throughput_per_hour(line),
         }
         if j < 0:  # episode end: see the module docstring for the final reward
-            done = [
-                (k, c)
-                for k in range(line.n_loaders)
-                if (c := line.pending_completion(k)) is not None
-            ]
-            reward = sum(self.rewards.reward(k, c) for k, c in done)
+            ends = [(k, line.pending_completion(k)) for k in range(line.n_loaders)]
+            done = [(k, c) for k, c in ends if c is not None]
+            # Every loader's last step: unfinished actions earn only the line's share.
+            reward = sum(self.rewards.reward(k, c) for k, c in ends)
             info.update(
                 reward_type="+".join(REWARD_NAMES[c.reward_type] for _, c in done) or "NONE",
                 valid=all(c.valid for _, c in done),

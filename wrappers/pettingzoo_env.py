@@ -59,7 +59,7 @@ class GantryAECEnv(AECEnv):
         self.line = line = make_line(line_config, seed)
         self.end_time = cfg.episode_seconds
         self.episode = Episode(line, self.end_time)  # no players: every loader is an agent
-        self.reward_calculator = RewardCalculator(cfg.rewards, line.n_steps, line.n_loaders)
+        self.reward_calculator = RewardCalculator(cfg.rewards, line.n_steps, line.n_loaders, line)
         n = line.n_loaders
         self.possible_agents = [f"loader_{i}" for i in range(n)]
         self._index = {a: i for i, a in enumerate(self.possible_agents)}
@@ -135,8 +135,8 @@ class GantryAECEnv(AECEnv):
             for a, k in self._index.items():
                 self.truncations[a] = True
                 done = line.pending_completion(k)
-                if done is not None:
-                    self.rewards[a] = self.reward_calculator.reward(k, done)
+                # An unfinished action earns only the line's share (0 without one).
+                self.rewards[a] = self.reward_calculator.reward(k, done)
                 self.infos[a] = self._request_info(k, t - self._t_request[k], done)
                 self.infos[a]["episode_stats"] = stats
             self.agent_selection = self.agents[0]

@@ -14,19 +14,39 @@ Drive penalty (``drive_penalty``), added on top:
                  drives (a detour the agent could have driven in one go);
   ``every``      ``drive_penalty_value`` for every drive;
   ``none``       no penalty.
+Line share (``line_share`` w, 0 by default): each loader's reward becomes
+  (1 - w) * its own reward above + w * (the delivery reward * workpieces the line delivered since
+  the loader's previous request), so with w = 1 every loader earns the same line output and the
+  independent learners play one common-payoff game instead of each scoring its own handling.
+  The output counts every loader's deliveries, co-players' too; a loader's final, cut-off step
+  (no completion of its own) still earns its share of what the line delivered during it.
 """
 
 from __future__ import annotations
 
 from gantry_sb3.config.env import RewardConfig
-from gantry_sb3.sim.backend import Completion, Kind, RewardType
+from gantry_sb3.sim.backend import Completion, Kind, LineBackend, RewardType
 
 
 class RewardCalculator:
-    """Reward of each loader's completed actions on one line (remembers each loader's last kind)."""
+    """Reward of each loader's completed actions on one line (remembers each loader's last kind).
 
-    def __init__(self, config: RewardConfig, n_steps: int, n_loaders: int) -> None:
+    ``line`` is read for the line share (its delivered count) and is needed when it is on.
+    """
+
+    def __init__(
+        self,
+        config: RewardConfig,
+        n_steps: int,
+        n_loaders: int,
+        line: LineBackend | None = None,
+    ) -> None:
+        if config.line_share > 0 and line is None:
+            raise ValueError("a line share needs the line (its delivered count)")
         self.config = config
+        self._line = line
+        self._share = config.line_share
+        self._finished_at = [0] * n_loaders  # the line's delivered count at each loader's request
         by_type = [config.other] * len(RewardType)
         by_type[RewardType.LOAD] = config.load
         by_type[RewardType.UNLOAD] = config.unload
@@ -44,10 +64,24 @@ class RewardCalculator:
     def reset(self) -> None:
         """A new episode: no loader has a previous action."""
         self._last_kind = [Kind.IDLE] * len(self._last_kind)
+        self._finished_at = [0] * len(self._finished_at)
 
-    def reward(self, loader: int, completion: Completion) -> float:
-        """Reward for ``loader``'s action reported in ``completion`` (0 before the first action)."""
-        if completion.action < 0:
+    def reward(self, loader: int, completion: Completion | None) -> float:
+        """Reward for ``loader``'s step ending now, whose own action reported ``completion``.
+
+        ``completion`` None: the episode ended with the loader's action unfinished (it earns
+        nothing of its own). Without a line share, 0 before the first action.
+        """
+        own = self._own(loader, completion)
+        if self._share == 0:
+            return own
+        finished = self._line.finished  # type: ignore[union-attr]  (checked in __init__)
+        output = self._by_type[RewardType.DELIVER] * (finished - self._finished_at[loader])
+        self._finished_at[loader] = finished
+        return (1.0 - self._share) * own + self._share * output
+
+    def _own(self, loader: int, completion: Completion | None) -> float:
+        if completion is None or completion.action < 0:
             return 0.0
         rtype = completion.reward_type
         if self._graduated and rtype == RewardType.UNLOAD:

@@ -66,7 +66,7 @@ class SharedLine:
         # ``backend``: a line built elsewhere (an external simulator's), instead of make_line's.
         self.line = line = backend if backend is not None else make_line(line_config, seed)
         self.end_time = self.env_config.episode_seconds
-        self.rewards = RewardCalculator(self.env_config.rewards, line.n_steps, line.n_loaders)
+        self.rewards = RewardCalculator(self.env_config.rewards, line.n_steps, line.n_loaders, line)
         self._fifo = FifoController()
         # A view's loader has no player: the episode returns its requests.
         self.episode = Episode(line, self.end_time, [self._fifo] * line.n_loaders)

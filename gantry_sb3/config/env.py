@@ -73,6 +73,14 @@ class RewardConfig(BaseModel):
     other: float = 0.0
     drive_penalty: Literal["none", "consecutive", "every"] = "none"
     drive_penalty_value: float = -1.0
+    line_share: float = Field(
+        default=0.0,
+        ge=0.0,
+        le=1.0,
+        description="share w of each loader's reward that is the line's output: (1 - w) * own "
+        "reward + w * delivery reward * workpieces delivered during its step; 1: every loader "
+        "earns the same (a common-payoff game); 0: the study's own rewards",
+    )
 
 
 class EnvConfig(BaseModel):
