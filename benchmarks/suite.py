@@ -121,6 +121,18 @@ def episodes_to_95(metrics: Path, window: int = 10) -> tuple[float, float]:
     return rows[e - 1]["episode"], rows[e - 1]["wall_seconds"]
 
 
+def merged(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
+    """``base`` with ``override`` laid over it, nested sections key by key (an override of
+    ``env.rewards.line_share`` keeps a preset's other reward values)."""
+    out = dict(base)
+    for key, value in override.items():
+        old = out.get(key)
+        out[key] = (
+            merged(old, value) if isinstance(old, dict) and isinstance(value, dict) else value
+        )
+    return out
+
+
 def entry_config(e: Entry, args: argparse.Namespace) -> tuple[dict[str, Any], float]:
     """The entry's run config (preset plus overrides) and its budget after the cap."""
     if e.preset.endswith((".yaml", ".yml")):  # a config file, e.g. a generated line
@@ -128,7 +140,7 @@ def entry_config(e: Entry, args: argparse.Namespace) -> tuple[dict[str, Any], fl
     else:
         data, _origin = load_raw(e.preset)
     for section, values in e.overrides.items():
-        data[section] = {**(data.get(section) or {}), **values}
+        data[section] = merged(data.get(section) or {}, values)
     episodes = int((data.get("training") or {}).get("episodes", 1200))
     budget = args.budget
     if args.max_episodes and episodes * budget > args.max_episodes:

@@ -212,3 +212,12 @@ def test_guarded_copy_of_a_run_trained_again_is_not_reused(
     os.utime(model, (written + 10, written + 10))  # trained again since
     again = bench_lines.guarded({"run": str(run)}, args)
     assert "guard" in calls[0] and again["error"] == "guard failed: not here"
+
+
+def test_overrides_keep_a_presets_other_nested_values() -> None:
+    """An override of one reward value keeps the preset's others (exp4's drive penalty)."""
+    e = suite.Entry("x", "exp4-drive-penalty", "preset", {"env": {"rewards": {"line_share": 1.0}}})
+    data, _ = suite.entry_config(e, argparse.Namespace(budget=1.0, max_episodes=0))
+    rewards = data["env"]["rewards"]
+    assert rewards["line_share"] == 1.0
+    assert rewards["drive_penalty"] != "none"
