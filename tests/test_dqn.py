@@ -792,11 +792,6 @@ def test_load_kwargs_and_buffer_discounts(tmp_path: Path) -> None:
     assert per_step.replay_buffer.gamma is None
 
 
-def test_rejects_n_steps() -> None:
-    with pytest.raises(ValueError, match="n_steps"):
-        masked_dqn(RandomMaskEnv(), n_steps=3)
-
-
 # -- SB3 compatibility ------------------------------------------------------------------------
 
 

@@ -575,7 +575,9 @@ def test_line_share_pays_the_lines_output() -> None:
         assert sum(line[i]) == 5.0 * finished  # the final, cut-off step included
         assert all(r % 5 == 0 and r >= 0 for r in line[i])
         assert own[i] != line[i]
-        assert half[i] == pytest.approx([0.5 * a + 0.5 * b for a, b in zip(own[i], line[i])])
+        assert half[i] == pytest.approx(
+            [0.5 * a + 0.5 * b for a, b in zip(own[i], line[i], strict=True)]
+        )
     with pytest.raises(ValueError, match="needs the line"):
         RewardCalculator(RewardConfig(line_share=0.5), n_steps=3, n_loaders=1)
     with pytest.raises(ValueError, match="less than or equal to 1"):

@@ -80,6 +80,13 @@ class AgentConfig(_Strict):
         "training, so a rising interval holds the targets steadier late in the run; null: "
         "fixed, as in the study",
     )
+    n_steps: PositiveInt = Field(
+        default=1,
+        description="dqn: n-step returns: each target sums the rewards of the loader's next n "
+        "steps (discounted by their durations, cut at the episode end) before bootstrapping, "
+        "so values follow what the actions did more and their own estimates less; 1: the "
+        "study's one-step targets; excludes munchausen_tau",
+    )
     fast_inference: bool = True
     double_q: bool = Field(
         default=False, description="dqn: Double DQN targets with the penalty mask (not the study's)"
@@ -171,6 +178,10 @@ class AgentConfig(_Strict):
             raise ValueError(f"target_update_final needs algo dqn, not {self.algo}")
         if self.average_episodes is not None and self.algo != "dqn":
             raise ValueError(f"average_episodes needs algo dqn, not {self.algo}")
+        if self.n_steps > 1 and self.algo != "dqn":
+            raise ValueError(f"n_steps needs algo dqn, not {self.algo}")
+        if self.n_steps > 1 and (self.munchausen_tau is not None or not self.duration_discount):
+            raise ValueError("n_steps needs duration_discount and excludes munchausen_tau")
         if self.munchausen_tau is not None and self.algo != "dqn":
             raise ValueError(f"munchausen_tau needs algo dqn, not {self.algo}")
         if self.munchausen_start > 0 and self.munchausen_tau is None:

@@ -112,6 +112,10 @@ class MaskedReplayBuffer(ReplayBuffer):
     plus:
 
     :param gamma: discount per unit of duration; None: samples carry no discounts (γ per step)
+    :param n_steps: n-step returns, as SB3's ``NStepReplayBuffer``: a sample's reward is
+        Σ_k γ^(d_0 + … + d_(k-1)) r_k over its next ``n_steps`` entries, cut after the first
+        episode end (so truncation still bootstraps), its next state and penalty those of the
+        last entry taken, its discount γ^(d_0 + … + d_last); 1: one-step samples. Needs ``gamma``
 
     ``kept`` (0 unless set): the first ``kept`` entries are never overwritten; once full, the
     buffer wraps around to ``kept`` instead of 0 (DQfD keeps its demonstrations for the run).
@@ -132,9 +136,14 @@ class MaskedReplayBuffer(ReplayBuffer):
         optimize_memory_usage: bool = False,
         handle_timeout_termination: bool = True,
         gamma: float | None = None,
+        n_steps: int = 1,
     ) -> None:
         if not isinstance(action_space, spaces.Discrete):
             raise ValueError("MaskedReplayBuffer needs a Discrete action space")
+        if n_steps < 1:
+            raise ValueError(f"n_steps must be at least 1, got {n_steps}")
+        if n_steps > 1 and (gamma is None or optimize_memory_usage):
+            raise ValueError("n_steps > 1 needs gamma and no optimize_memory_usage")
         if isinstance(observation_space, spaces.Dict):
             raise ValueError("MaskedReplayBuffer does not support Dict observation spaces")
         super().__init__(
@@ -147,6 +156,7 @@ class MaskedReplayBuffer(ReplayBuffer):
             handle_timeout_termination=handle_timeout_termination,
         )
         self.gamma = gamma
+        self.n_steps = n_steps
         shape = (self.buffer_size, self.n_envs, int(action_space.n))
         self.penalties = np.zeros(shape, dtype=np.float32)
         self.next_penalties = np.zeros(shape, dtype=np.float32)
@@ -154,6 +164,7 @@ class MaskedReplayBuffer(ReplayBuffer):
         self.demo_actions = np.full((self.buffer_size, self.n_envs), NO_RULE_ACTION, np.int64)
         self.rng = np.random.default_rng()
         self.kept = 0
+        self.kept_cut = False  # the entry at ``kept`` was overwritten since the kept ones
 
     def add(
         self,
@@ -173,6 +184,9 @@ class MaskedReplayBuffer(ReplayBuffer):
         (n_envs, n_actions), ``durations`` and ``demo_actions``, shape (n_envs,). Missing ones
         store 0 / 0 / 1 / -1 (no demonstration).
         """
+        if getattr(self, "kept", 0) and self.full and self.pos == self.kept:
+            # Overwrites the write after the kept ones: their last no longer runs on into it
+            self.kept_cut = True
         # Written before super().add() advances self.pos
         self.penalties[self.pos] = 0.0 if penalties is None else penalties
         self.next_penalties[self.pos] = 0.0 if next_penalties is None else next_penalties
@@ -198,6 +212,8 @@ class MaskedReplayBuffer(ReplayBuffer):
         self, batch_inds: np.ndarray, env: VecNormalize | None = None
     ) -> MaskedReplayBufferSamples:  # type: ignore[override]
         if self.n_envs == 1:
+            env_inds = np.zeros(len(batch_inds), np.int64)
+
             # Nothing to draw (integers(0, 1) consumes no randomness), and take() on the one
             # env's rows copies the same data as fancy indexing at half the cost
             def pick(array: np.ndarray, inds: np.ndarray) -> np.ndarray:
@@ -207,6 +223,9 @@ class MaskedReplayBuffer(ReplayBuffer):
 
             def pick(array: np.ndarray, inds: np.ndarray) -> np.ndarray:
                 return array[inds, env_inds]
+
+        if self.n_steps > 1:
+            return self._n_step_samples(batch_inds, env_inds, env)
 
         if self.optimize_memory_usage:
             next_obs = pick(self.observations, (batch_inds + 1) % self.buffer_size)
@@ -238,6 +257,60 @@ class MaskedReplayBuffer(ReplayBuffer):
             next_penalties=to_torch(pick(self.next_penalties, batch_inds)),
             demo_actions=to_torch(pick(self.demo_actions, batch_inds).reshape(-1, 1)),
         )
+
+    def _n_step_samples(
+        self, batch_inds: np.ndarray, env_inds: np.ndarray, env: VecNormalize | None
+    ) -> MaskedReplayBufferSamples:
+        """Samples with n-step returns (see the class); the first entry's s, a, P(s) and
+        demonstration as in one-step samples."""
+        rows = self._following_rows(batch_inds)  # (batch, n): each sample's next entries
+        cols = env_inds[:, None]
+        newest = (
+            self.pos - 1 if self.pos > 0 and not (self.full and self.pos == self.kept) else -1
+        ) % self.buffer_size
+        # A run of entries ends at an episode end, at the newest entry (its successor is the
+        # oldest) and, once the entry after the kept demonstrations was overwritten, at the
+        # last of them
+        ends = (self.dones[rows, cols] > 0) | (self.timeouts[rows, cols] > 0) | (rows == newest)
+        if getattr(self, "kept_cut", False):
+            ends |= rows == self.kept - 1
+        n = self.n_steps
+        last = np.where(ends.any(axis=1), ends.argmax(axis=1), n - 1)
+        taken = np.arange(n)[None, :] <= last[:, None]
+        durations = np.where(taken, self.durations[rows, cols], 0.0)
+        before = np.cumsum(durations, axis=1) - durations  # time from the first decision
+        rewards = self._normalize_reward(self.rewards[rows, cols], env)
+        gamma = float(self.gamma)  # type: ignore[arg-type]  (checked in __init__)
+        returns = (np.where(taken, rewards, 0.0) * gamma**before).sum(axis=1, keepdims=True)
+        end_rows = rows[np.arange(len(rows)), last]
+        dones = self.dones[end_rows, env_inds] * (1 - self.timeouts[end_rows, env_inds])
+        first = batch_inds, env_inds
+        return MaskedReplayBufferSamples(
+            observations=self.to_torch(self._normalize_obs(self.observations[first], env)),
+            actions=self.to_torch(self.actions[first]),
+            next_observations=self.to_torch(
+                self._normalize_obs(self.next_observations[end_rows, env_inds], env)
+            ),
+            dones=self.to_torch(dones.reshape(-1, 1).astype(np.float32)),
+            rewards=self.to_torch(returns.astype(np.float32)),
+            discounts=self.to_torch(
+                (gamma ** durations.sum(axis=1, keepdims=True)).astype(np.float32)
+            ),
+            penalties=self.to_torch(self.penalties[first]),
+            next_penalties=self.to_torch(self.next_penalties[end_rows, env_inds]),
+            demo_actions=self.to_torch(self.demo_actions[first].reshape(-1, 1)),
+        )
+
+    def _following_rows(self, batch_inds: np.ndarray) -> np.ndarray:
+        """(batch, n_steps): each index and the n_steps - 1 written after it (wrapping to
+        ``kept``, where writing resumes once the buffer is full)."""
+        rows = np.empty((len(batch_inds), self.n_steps), np.int64)
+        rows[:, 0] = batch_inds
+        for k in range(1, self.n_steps):
+            following = rows[:, k - 1] + 1
+            following[following == self.buffer_size] = self.kept
+            rows[:, k] = following
+        return rows
 
 
 @dataclass
@@ -428,8 +501,11 @@ class MaskedDQN(DQN):
     step-based cadence and linear ε schedule; without the env keys it then behaves like SB3's DQN.
 
     All arguments but ``policy`` and ``env`` are keywords. Those not listed below go to ``DQN``
-    and mean the same there (``n_steps`` is not supported: the buffer's discounts are the
-    duration discount). Their defaults are DQN's, except those in ``STUDY_DEFAULTS``
+    and mean the same there, but ``n_steps``: the n-step returns of the ``MaskedReplayBuffer``
+    (``replay_buffer_kwargs["n_steps"]``, discounted by the steps' durations; SB3's own n-step
+    buffer would not carry the penalties), so ``model.n_steps`` stays SB3's 1; it excludes
+    ``munchausen_tau`` and needs ``duration_discount``. Their defaults are DQN's, except those
+    in ``STUDY_DEFAULTS``
     (buffer_size, learning_starts, batch_size, train_freq, exploration_final_eps,
     ``device="cpu"``), ``replay_buffer_class=MaskedReplayBuffer``, and ``policy_kwargs``:
     net_arch [32, 32, 32] and Adam with ``fused=True`` unless it sets an optimizer (same
@@ -528,8 +604,16 @@ class MaskedDQN(DQN):
     ) -> None:
         if not np.isfinite(penalty):
             raise ValueError("penalty must be finite (0 * inf is NaN)")
-        if kwargs.get("n_steps", 1) != 1:
-            raise ValueError("MaskedDQN does not support n_steps: its discounts are γ^duration")
+        n_steps = kwargs.pop("n_steps", 1)
+        if n_steps != 1:
+            if not duration_discount:
+                raise ValueError("n_steps needs duration_discount (no durations: each step is 1)")
+            if munchausen_tau is not None:
+                raise ValueError("n_steps and munchausen_tau exclude each other")
+            kwargs["replay_buffer_kwargs"] = {
+                **(kwargs.get("replay_buffer_kwargs") or {}),
+                "n_steps": n_steps,
+            }
         if (
             gradient_step_prob is None
             and kwargs.get("gradient_steps", 1) < 0
@@ -744,8 +828,9 @@ class MaskedDQN(DQN):
             self.replay_buffer.demo_actions = np.full(shape, NO_RULE_ACTION, np.int64)
         # Sampling continues the model's generator (saved with the model), not the pickled copy
         self.replay_buffer.rng = self._replay_rng
-        # The model's γ decides the discounts (buffers pickled before they held γ lack it)
+        # The model's γ and n decide the discounts (buffers pickled before they held γ lack it)
         self.replay_buffer.gamma = self._duration_gamma()
+        self.replay_buffer.n_steps = self.replay_buffer_kwargs.get("n_steps", 1)
 
     def _excluded_save_params(self) -> list[str]:
         # The numpy mirrors and the parameter list only refer to the policy's weights; all are

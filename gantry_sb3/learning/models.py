@@ -74,6 +74,7 @@ def build_model(
             exploration_decay=agent.epsilon_decay,
             fast_inference=agent.fast_inference,
             double_q=agent.double_q,
+            n_steps=agent.n_steps,
             munchausen_tau=agent.munchausen_tau,
             munchausen_start_episodes=munchausen_start_episodes(agent, episodes),
             learning_rate_final=agent.learning_rate_final,
