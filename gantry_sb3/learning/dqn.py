@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import io
 import pathlib
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, ClassVar, NamedTuple, TypeVar
 
@@ -211,9 +212,9 @@ class MaskedReplayBuffer(ReplayBuffer):
     def _get_samples(
         self, batch_inds: np.ndarray, env: VecNormalize | None = None
     ) -> MaskedReplayBufferSamples:  # type: ignore[override]
+        # pick(array, inds): the entries at inds, shape (batch,) or (batch, n_steps), of each
+        # sample's env
         if self.n_envs == 1:
-            env_inds = np.zeros(len(batch_inds), np.int64)
-
             # Nothing to draw (integers(0, 1) consumes no randomness), and take() on the one
             # env's rows copies the same data as fancy indexing at half the cost
             def pick(array: np.ndarray, inds: np.ndarray) -> np.ndarray:
@@ -222,11 +223,16 @@ class MaskedReplayBuffer(ReplayBuffer):
             env_inds = self.rng.integers(0, self.n_envs, size=len(batch_inds))
 
             def pick(array: np.ndarray, inds: np.ndarray) -> np.ndarray:
-                return array[inds, env_inds]
+                return array[inds, env_inds if inds.ndim == 1 else env_inds[:, None]]
 
+        # The picked arrays are already copies: no second copy into torch (on CPU, from_numpy
+        # is as_tensor at a third of the cost)
+        if self.device.type == "cpu":
+            to_torch = th.from_numpy
+        else:
+            to_torch = lambda array: self.to_torch(array, copy=False)  # noqa: E731
         if self.n_steps > 1:
-            return self._n_step_samples(batch_inds, env_inds, env)
-
+            return self._n_step_samples(batch_inds, pick, to_torch, env)
         if self.optimize_memory_usage:
             next_obs = pick(self.observations, (batch_inds + 1) % self.buffer_size)
         else:
@@ -234,12 +240,6 @@ class MaskedReplayBuffer(ReplayBuffer):
         # Only use dones that are not due to timeouts
         dones = pick(self.dones, batch_inds) * (1 - pick(self.timeouts, batch_inds))
         rewards = self._normalize_reward(pick(self.rewards, batch_inds).reshape(-1, 1), env)
-        # The picked arrays are already copies: no second copy into torch (on CPU, from_numpy
-        # is as_tensor at a third of the cost)
-        if self.device.type == "cpu":
-            to_torch = th.from_numpy
-        else:
-            to_torch = lambda array: self.to_torch(array, copy=False)  # noqa: E731
         discounts = None
         if self.gamma is not None:
             # γ ** durations, without Tensor.__rpow__'s Python wrapper (~4 µs)
@@ -259,46 +259,46 @@ class MaskedReplayBuffer(ReplayBuffer):
         )
 
     def _n_step_samples(
-        self, batch_inds: np.ndarray, env_inds: np.ndarray, env: VecNormalize | None
+        self,
+        batch_inds: np.ndarray,
+        pick: Callable[[np.ndarray, np.ndarray], np.ndarray],
+        to_torch: Callable[[np.ndarray], th.Tensor],
+        env: VecNormalize | None,
     ) -> MaskedReplayBufferSamples:
         """Samples with n-step returns (see the class); the first entry's s, a, P(s) and
         demonstration as in one-step samples."""
         rows = self._following_rows(batch_inds)  # (batch, n): each sample's next entries
-        cols = env_inds[:, None]
         newest = (
             self.pos - 1 if self.pos > 0 and not (self.full and self.pos == self.kept) else -1
         ) % self.buffer_size
         # A run of entries ends at an episode end, at the newest entry (its successor is the
         # oldest) and, once the entry after the kept demonstrations was overwritten, at the
         # last of them
-        ends = (self.dones[rows, cols] > 0) | (self.timeouts[rows, cols] > 0) | (rows == newest)
+        ends = (pick(self.dones, rows) > 0) | (pick(self.timeouts, rows) > 0) | (rows == newest)
         if getattr(self, "kept_cut", False):
             ends |= rows == self.kept - 1
         n = self.n_steps
         last = np.where(ends.any(axis=1), ends.argmax(axis=1), n - 1)
         taken = np.arange(n)[None, :] <= last[:, None]
-        durations = np.where(taken, self.durations[rows, cols], 0.0)
+        durations = np.where(taken, pick(self.durations, rows), np.float32(0))
         before = np.cumsum(durations, axis=1) - durations  # time from the first decision
-        rewards = self._normalize_reward(self.rewards[rows, cols], env)
-        gamma = float(self.gamma)  # type: ignore[arg-type]  (checked in __init__)
-        returns = (np.where(taken, rewards, 0.0) * gamma**before).sum(axis=1, keepdims=True)
+        gamma = np.float32(self.gamma)  # checked in __init__
+        rewards = np.where(taken, self._normalize_reward(pick(self.rewards, rows), env), 0)
+        returns = (rewards * gamma**before).sum(axis=1, keepdims=True, dtype=np.float32)
         end_rows = rows[np.arange(len(rows)), last]
-        dones = self.dones[end_rows, env_inds] * (1 - self.timeouts[end_rows, env_inds])
-        first = batch_inds, env_inds
+        dones = pick(self.dones, end_rows) * (1 - pick(self.timeouts, end_rows))
         return MaskedReplayBufferSamples(
-            observations=self.to_torch(self._normalize_obs(self.observations[first], env)),
-            actions=self.to_torch(self.actions[first]),
-            next_observations=self.to_torch(
-                self._normalize_obs(self.next_observations[end_rows, env_inds], env)
+            observations=to_torch(self._normalize_obs(pick(self.observations, batch_inds), env)),
+            actions=to_torch(pick(self.actions, batch_inds)),
+            next_observations=to_torch(
+                self._normalize_obs(pick(self.next_observations, end_rows), env)
             ),
-            dones=self.to_torch(dones.reshape(-1, 1).astype(np.float32)),
-            rewards=self.to_torch(returns.astype(np.float32)),
-            discounts=self.to_torch(
-                (gamma ** durations.sum(axis=1, keepdims=True)).astype(np.float32)
-            ),
-            penalties=self.to_torch(self.penalties[first]),
-            next_penalties=self.to_torch(self.next_penalties[end_rows, env_inds]),
-            demo_actions=self.to_torch(self.demo_actions[first].reshape(-1, 1)),
+            dones=to_torch(dones.reshape(-1, 1)),
+            rewards=to_torch(returns),
+            discounts=to_torch(gamma ** durations.sum(axis=1, keepdims=True, dtype=np.float32)),
+            penalties=to_torch(pick(self.penalties, batch_inds)),
+            next_penalties=to_torch(pick(self.next_penalties, end_rows)),
+            demo_actions=to_torch(pick(self.demo_actions, batch_inds).reshape(-1, 1)),
         )
 
     def _following_rows(self, batch_inds: np.ndarray) -> np.ndarray:
