@@ -685,6 +685,8 @@ def test_config_options_are_documented() -> None:
         "munchausen_tau",
         "munchausen_start",
         "target_update_final",
+        "n_steps",
+        "hysteresis",
     ):
         assert fields[name].description, name
 

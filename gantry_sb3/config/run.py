@@ -87,6 +87,15 @@ class AgentConfig(_Strict):
         "so values follow what the actions did more and their own estimates less; 1: the "
         "study's one-step targets; excludes munchausen_tau",
     )
+    hysteresis: float | None = Field(
+        default=None,
+        gt=0,
+        lt=1,
+        description="dqn: hysteretic Q-learning: samples whose target lies below their Q-value "
+        "weigh this much in the loss (the others 1), so values fall more slowly than they rise "
+        "and one loader's losses from another's exploration or change of policy unlearn less "
+        "of its coordinated policy; null: every sample weighs 1, as in the study",
+    )
     fast_inference: bool = True
     double_q: bool = Field(
         default=False, description="dqn: Double DQN targets with the penalty mask (not the study's)"
@@ -182,6 +191,8 @@ class AgentConfig(_Strict):
             raise ValueError(f"n_steps needs algo dqn, not {self.algo}")
         if self.n_steps > 1 and (self.munchausen_tau is not None or not self.duration_discount):
             raise ValueError("n_steps needs duration_discount and excludes munchausen_tau")
+        if self.hysteresis is not None and self.algo != "dqn":
+            raise ValueError(f"hysteresis needs algo dqn, not {self.algo}")
         if self.munchausen_tau is not None and self.algo != "dqn":
             raise ValueError(f"munchausen_tau needs algo dqn, not {self.algo}")
         if self.munchausen_start > 0 and self.munchausen_tau is None:

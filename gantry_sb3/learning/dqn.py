@@ -556,6 +556,12 @@ class MaskedDQN(DQN):
         ``anneal_episodes`` episodes of training (None: SB3's ``learning_rate`` schedule, which
         runs on timesteps, the study's constant)
     :param anneal_episodes: the episodes of that fall: the run's budget
+    :param hysteresis: hysteretic Q-learning (Matignon et al. 2007): a sample whose target lies
+        below its Q-value (a negative TD error) weighs this much (0 < h < 1) in the loss, the
+        others 1, so a value falls more slowly than it rises. A cooperative loader's bad outcome
+        is often another loader's exploration or change of policy, not its own action's worth;
+        learning less from it keeps the loaders' coordinated policies from unlearning each
+        other. None: every sample weighs 1, as in the study
     :param average_episodes: act outside training (``predict``: validation, evaluation, the
         guard, ``serve``; and ``export``) with an exponential moving average of the learned
         Q-network's weights over about this many episodes, updated at each episode end,
@@ -598,6 +604,7 @@ class MaskedDQN(DQN):
         learning_rate_final: float | None = None,
         anneal_episodes: int | None = None,
         average_episodes: int | None = None,
+        hysteresis: float | None = None,
         rule_guidance: RuleGuidance | None = None,
         _init_setup_model: bool = True,
         **kwargs: Any,
@@ -631,6 +638,8 @@ class MaskedDQN(DQN):
                 )
             if anneal_episodes is None or anneal_episodes < 1:
                 raise ValueError("target_update_episodes_final needs anneal_episodes >= 1")
+        if hysteresis is not None and not 0 < hysteresis < 1:
+            raise ValueError(f"hysteresis must lie between 0 and 1 (exclusive), got {hysteresis}")
         if munchausen_tau is not None and not munchausen_tau > 0:
             raise ValueError("munchausen_tau must be positive")
         if munchausen_start_episodes < 0:
@@ -676,6 +685,7 @@ class MaskedDQN(DQN):
         self.learning_rate_final = learning_rate_final
         self.anneal_episodes = anneal_episodes
         self.average_episodes = average_episodes
+        self.hysteresis = hysteresis
         self.rule_guidance = rule_guidance if rule_guidance is not None else RuleGuidance()
         # Episodes ended since training began: the clock of the rule share and the margin weight
         self._training_episodes = 0
@@ -1221,7 +1231,14 @@ class MaskedDQN(DQN):
             # The penalised Q − P is compared with the target, as in the study
             q_values = self.q_net(replay_data.observations) - replay_data.penalties
             current_q_values = th.gather(q_values, dim=1, index=replay_data.actions.long())
-            loss = th.nn.functional.smooth_l1_loss(current_q_values, target_q_values)
+            if self.hysteresis is None:
+                loss = th.nn.functional.smooth_l1_loss(current_q_values, target_q_values)
+            else:
+                per_sample = th.nn.functional.smooth_l1_loss(
+                    current_q_values, target_q_values, reduction="none"
+                )
+                falls = target_q_values < current_q_values.detach()
+                loss = (th.where(falls, self.hysteresis, 1.0) * per_sample).mean()
             losses.append(loss.item())  # the TD loss; the margin loss is logged apart
             if margin_weight > 0 and replay_data.demo_actions is not None:
                 # On the allowed actions Q − P is Q: the max of J_E runs over those only

@@ -75,6 +75,7 @@ def build_model(
             fast_inference=agent.fast_inference,
             double_q=agent.double_q,
             n_steps=agent.n_steps,
+            hysteresis=agent.hysteresis,
             munchausen_tau=agent.munchausen_tau,
             munchausen_start_episodes=munchausen_start_episodes(agent, episodes),
             learning_rate_final=agent.learning_rate_final,
