@@ -17,7 +17,12 @@ from gantry_sb3.cli.app import app
 from gantry_sb3.config.files import load_line_config, preset_names
 from gantry_sb3.config.run import load_run_config
 from gantry_sb3.learning.evaluation import MaskedRandom, run_episodes
-from gantry_sb3.learning.players import GlobalModelController, ModelCoPlayer, PerLoader
+from gantry_sb3.learning.players import (
+    GlobalModelController,
+    ModelCoPlayer,
+    PerLoader,
+    RuleUntilLearning,
+)
 from gantry_sb3.learning.rundir import RunDirectory
 from gantry_sb3.learning.trainer import Trainer
 from gantry_sb3.sim import (
@@ -230,6 +235,37 @@ def test_model_co_player_sees_what_the_agent_view_showed(name: str) -> None:
     stats = run_episode(line, players, env.episode_seconds)
     assert len(in_view.seen) > 50 and as_player.seen == in_view.seen
     assert stats.throughput_per_hour == thr
+
+
+def test_rule_until_learning_plays_the_rule_then_the_model() -> None:
+    """Before their models learn, alternating co-players play the rule (their models unasked):
+    with one advisor for all loaders, the episode is FIFO's. Once a model learns, it plays, as a
+    plain co-player would."""
+    from gantry_sb3.wrappers.advice import RuleAdvisor
+
+    cfg, env = load_line_config("three-loaders-4x2"), EnvConfig(episode_minutes=20)
+
+    def episode(players: list[Any]) -> float:
+        line = make_line(cfg, 0)
+        line.reset(_episode_seed(5))
+        return run_episode(line, PerLoader(players), env.episode_seconds).throughput_per_hour
+
+    fifo = episode([FifoController()] * 3)
+    rule = RuleAdvisor.named("fifo")
+    waiting = [RecordingModel() for _ in range(3)]
+    early = [
+        RuleUntilLearning(ModelCoPlayer(m, i, env), rule, lambda: False)
+        for i, m in enumerate(waiting)
+    ]
+    assert episode(early) == fifo > 0 and all(m.seen == [] for m in waiting)
+
+    plain, learning = RecordingModel(), RecordingModel()
+    alone = episode([ModelCoPlayer(plain, 0, env), *[FifoController()] * 2])
+    late = RuleUntilLearning(
+        ModelCoPlayer(learning, 0, env), RuleAdvisor.named("fifo"), lambda: True
+    )
+    assert episode([late, *[FifoController()] * 2]) == alone
+    assert learning.seen == plain.seen != []
 
 
 def test_global_model_controller_sees_what_the_global_view_showed() -> None:

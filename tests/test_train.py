@@ -69,6 +69,26 @@ def test_replay_holds_every_step_and_turns_go_on_from_the_last_state(
         assert np.array_equal(obs[1:][within], following[:-1][within])
 
 
+def test_alternating_co_players_play_the_guide_rule_until_their_warm_up(tmp_path: Path) -> None:
+    """Each agent's line has the other loaders played by their models, through the guide
+    rule until the model's warm-up is over."""
+    from gantry_sb3.learning.players import ModelCoPlayer, RuleUntilLearning
+    from gantry_sb3.sim import FifoController
+
+    cfg = tiny("alternating", alternate_episodes=1)
+    cfg = cfg.model_copy(update={"agent": cfg.agent.model_copy(update={"guide_rule": "fifo"})})
+    run = RunDirectory(tmp_path / "run")
+    run.create()
+    trainer = Trainer(cfg, run)
+    trainer.run()
+    for i, line in enumerate(trainer._shared):
+        (j,) = {0, 1} - {i}
+        player = line.episode.players[j]
+        assert isinstance(player, RuleUntilLearning) and isinstance(player.player, ModelCoPlayer)
+        assert isinstance(player.rule.controller, FifoController)  # type: ignore[attr-defined]
+        assert player.learning() == (player.player.model.num_timesteps > 100)
+
+
 @pytest.mark.parametrize("mode", ["threaded", "alternating"])
 def test_run_directory_is_complete(tmp_path: Path, mode: str) -> None:
     run = train(tiny(mode), tmp_path / "run")

@@ -10,7 +10,7 @@ as the controllers of a validation (:mod:`gantry_sb3.learning.evaluation`).
 from __future__ import annotations
 
 import inspect
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -72,6 +72,33 @@ class ModelCoPlayer:
             obs = decision.observation.build()
             action, _ = self.model.predict(obs, deterministic=self.deterministic)
         return decision.actions.to_global[int(np.asarray(action).item())]
+
+
+class RuleUntilLearning:
+    """A co-player that plays the guide rule until its model has begun to learn, then the model.
+
+    In the alternating mode a model learns only in its turns, so before its first turn its
+    network is untrained and its greedy actions are arbitrary: the learner of the first turn
+    would learn against loaders that deliver nothing. The rule is what a rule-guided model
+    starts from (its warm-up takes the rule's actions), so it stands in until then. ``rule``
+    should be the advisor the learner's view is advised by, so that the rule's job reservations
+    coordinate both loaders as when the rule plays them all.
+    """
+
+    def __init__(
+        self, player: ModelCoPlayer, rule: Controller, learning: Callable[[], bool]
+    ) -> None:
+        self.player = player
+        self.rule = rule
+        self.learning = learning
+
+    def reset(self, line: LineBackend) -> None:
+        self.player.reset(line)
+
+    def decide(self, line: LineBackend, loader: int) -> int:
+        if self.learning():
+            return self.player.decide(line, loader)
+        return self.rule.decide(line, loader)
 
 
 class GlobalModelController:

@@ -7,7 +7,8 @@ threaded (the study's setting)
     the same learning curves on every run. ε is shared by all agents.
 alternating
     One thread. Each agent has its own line on which the other loaders are played by the other
-    agents' current models; the agents take turns learning K episodes each.
+    agents' current models; the agents take turns learning K episodes each. With a guide
+    rule, a loader whose model has not yet had its warm-up is played by the rule.
 
 Both write the same run directory (see :mod:`gantry_sb3.learning.rundir`). A new run writes a
 checkpoint at episode 0, before its first step, so a run killed at any moment can be resumed.
@@ -38,7 +39,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 from gantry_sb3.config.files import ConfigError
 from gantry_sb3.config.run import RunConfig
 from gantry_sb3.learning.models import build_model, fit_to_budget, load_model
-from gantry_sb3.learning.players import ModelCoPlayer
+from gantry_sb3.learning.players import ModelCoPlayer, RuleUntilLearning
 from gantry_sb3.learning.recorder import AgentEpisodeCallback, EpisodeRecorder
 from gantry_sb3.learning.rundir import (
     Checkpoint,
@@ -47,6 +48,7 @@ from gantry_sb3.learning.rundir import (
     atomic_write_text,
 )
 from gantry_sb3.learning.vec_env import ViewVecEnv
+from gantry_sb3.sim.backend import Controller
 from gantry_sb3.sim.external import ExternalLine, ExternalLink
 from gantry_sb3.wrappers import AgentView, GlobalView, SharedLine, run_threads
 from gantry_sb3.wrappers.decision import RuleAdvisor
@@ -72,6 +74,11 @@ class TrainingInterrupted(KeyboardInterrupt):
 
 def _vec(env: Any) -> DummyVecEnv:
     return ViewVecEnv([lambda: Monitor(env)])
+
+
+def _learning(model: BaseAlgorithm) -> Callable[[], bool]:
+    """Whether ``model`` has begun to learn: its warm-up (``learning_starts``) is over."""
+    return lambda: model.num_timesteps > getattr(model, "learning_starts", 0)
 
 
 class Trainer:
@@ -421,16 +428,20 @@ class Trainer:
         n = len(cfg.line.loaders)
         # One line per agent: agent i's view, the other loaders played by the other models.
         lines = [self._shared_line() for _ in range(n)]
-        views = [AgentView(lines[i], i, self._rule()) for i in range(n)]
+        rules = [self._rule() for _ in range(n)]
+        views = [AgentView(lines[i], i, rules[i]) for i in range(n)]
         envs = [_vec(v) for v in views]
         models = [self._model(i, envs[i]) for i in range(n)]
         self._share_epsilon(models, all_drive=True)
         for i, line in enumerate(lines):
             for j in range(n):
                 if j != i:
-                    player = ModelCoPlayer(
+                    player: Controller = ModelCoPlayer(
                         models[j], j, cfg.env, deterministic=not t.co_player_epsilon
                     )
+                    rule = rules[i]
+                    if rule is not None:  # until j's first turn, its loader plays the rule
+                        player = RuleUntilLearning(player, rule, _learning(models[j]))
                     line.set_co_player(j, player)
         recorder = self._recorder(models, n)
         callbacks = [self._callback(i, recorder, views[i].action_names) for i in range(n)]
