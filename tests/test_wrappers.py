@@ -25,6 +25,8 @@ from gantry_sb3.sim import (
     LineConfig,
     LoaderConfig,
     RewardType,
+    make_line,
+    run_episode,
 )
 from gantry_sb3.sim.line import EMPTY, FAILED, FINISHED, PROCESSING, WAIT
 from gantry_sb3.wrappers import (
@@ -996,6 +998,43 @@ def test_pettingzoo_aec_api() -> None:
         action = None if trunc else sample(obs["action_mask"].astype(bool), rng)
         env.step(action)
     assert env.agents == []
+
+
+@pytest.mark.parametrize("hinted", [True, False])
+def test_pettingzoo_rule_action_is_the_rules(hinted: bool) -> None:
+    """With ``rule``, every request's info holds the rule's local action, one rule for all
+    loaders: agents that follow it play the rule's episode (where the mask may bar the
+    rule's drive, as without a hint, the advice is the allowed drive on the way)."""
+    pytest.importorskip("pettingzoo")
+    from gantry_sb3.wrappers.pettingzoo_env import GantryAECEnv
+
+    cfg = preset("three-loaders-4x2")
+    env_cfg = EnvConfig(episode_minutes=20, rule_hint=["fifo"] if hinted else [])
+    env = GantryAECEnv(cfg, env_cfg, seed=0, rule="fifo")
+    env.reset(seed=7)
+    advised = 0
+    for _agent in env.agent_iter():
+        obs, _, _, trunc, info = env.last()
+        if trunc:
+            assert "rule_action" not in info  # the end is no request
+            env.step(None)
+            continue
+        action = info["rule_action"]
+        assert obs["action_mask"][action]
+        advised += 1
+        env.step(action)
+    stats = info["episode_stats"]
+    line = make_line(cfg, 0)
+    line.reset(int(np.random.default_rng(7).integers(2**63)))
+    fifo = run_episode(line, FifoController(), env_cfg.episode_seconds)
+    assert advised > 100
+    if hinted:  # a hinted rule's action is always allowed: the episode is FIFO's own
+        assert stats.finished == fifo.finished > 0 and stats.actions == fifo.actions
+    plain = GantryAECEnv(cfg, env_cfg, seed=0)
+    plain.reset(seed=7)
+    assert "rule_action" not in plain.last()[4]
+    with pytest.raises(ValueError, match="unknown rule"):
+        GantryAECEnv(cfg, env_cfg, seed=0, rule="lifo")
 
 
 def test_wrappers_import_without_pettingzoo() -> None:

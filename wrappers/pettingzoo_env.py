@@ -12,7 +12,10 @@ Optional: this module needs the ``pettingzoo`` extra (``gantry_sb3.wrappers`` do
   :class:`~gantry_sb3.wrappers.decision.LoaderDecision`, as for the per-agent view) holds
   ``duration`` (time between the agent's two requests, 0 at reset), ``sim_time``,
   ``reward_type``, ``valid``, ``throughput_per_hour``, ``action_mask``, ``exploration_mask``,
-  ``penalty``; at the episode end also ``episode_stats``.
+  ``penalty``; at the episode end also ``episode_stats``. With a ``rule`` (``fifo`` or
+  ``heuristic``), the infos of requests also carry ``rule_action``: that rule's local action
+  for the agent now, within the mask, one rule for all loaders (as when it plays them all), for
+  learners guided by it (as ``agent.guide_rule`` guides the toolkit's own).
 * The episode ends for all agents together at the end time (``truncated``); the actions still
   running earn nothing, the ones completed exactly at the end keep their rewards (requests at
   the end time are not served).
@@ -39,6 +42,7 @@ from gantry_sb3.config.line import LineConfig
 from gantry_sb3.sim.backend import Completion, index_of
 from gantry_sb3.sim.episode import Episode
 from gantry_sb3.sim.factory import make_line
+from gantry_sb3.wrappers.advice import RuleAdvisor
 from gantry_sb3.wrappers.decision import LoaderDecision
 from gantry_sb3.wrappers.rewards import RewardCalculator
 
@@ -53,6 +57,7 @@ class GantryAECEnv(AECEnv):
         line_config: LineConfig,
         env_config: EnvConfig | None = None,
         seed: int | None = None,
+        rule: str | None = None,
     ) -> None:
         super().__init__()
         self.env_config = cfg = env_config if env_config is not None else EnvConfig()
@@ -65,6 +70,10 @@ class GantryAECEnv(AECEnv):
         self._index = {a: i for i, a in enumerate(self.possible_agents)}
         # Per loader: its rules, observation and penalty, and the infos built from them.
         self.decisions = [LoaderDecision(line, i, cfg) for i in range(n)]
+        if rule is not None:
+            advisor = RuleAdvisor.shared(line, rule)  # the hints' own, when the rule is hinted
+            for decision in self.decisions:
+                decision.rule = advisor
         self._observation_spaces = {
             a: spaces.Dict(
                 {
@@ -137,7 +146,7 @@ class GantryAECEnv(AECEnv):
                 done = line.pending_completion(k)
                 # An unfinished action earns only the line's share (0 without one).
                 self.rewards[a] = self.reward_calculator.reward(k, done)
-                self.infos[a] = self._request_info(k, t - self._t_request[k], done)
+                self.infos[a] = self._request_info(k, t - self._t_request[k], done, end=True)
                 self.infos[a]["episode_stats"] = stats
             self.agent_selection = self.agents[0]
         else:
@@ -155,8 +164,11 @@ class GantryAECEnv(AECEnv):
         pass
 
     # ------------------------------------------------------------------ internals
-    def _request_info(self, i: int, duration: float, done: Completion | None) -> dict[str, Any]:
+    def _request_info(
+        self, i: int, duration: float, done: Completion | None, end: bool = False
+    ) -> dict[str, Any]:
         self._t_request[i] = self.line.time
         decision = self.decisions[i]
         decision.update()
-        return decision.request_info(duration, done)
+        info = decision.request_info(duration, done)
+        return info if end else decision.advise(info)  # the end is no request: no advice
