@@ -586,6 +586,55 @@ def test_line_share_pays_the_lines_output() -> None:
         RewardConfig(line_share=1.5)
 
 
+def team_share_rewards(share: float) -> list[list[float]]:
+    """Every loader of the three-loader line a view, by FIFO's decisions: the rewards."""
+    env = EnvConfig(episode_minutes=30, rewards=RewardConfig(team_share=share))
+    shared = SharedLine(preset("three-loaders-4x2"), env, seed=5)
+    views = [AgentView(shared, i) for i in range(3)]
+    script = FifoController()
+    rewards: list[list[float]] = [[], [], []]
+
+    def agent(i: int) -> None:
+        view = views[i]
+        view.reset()
+        if i == 0:
+            script.reset(shared.line)
+        while True:
+            _, r, _, trunc, _ = view.step(view.actions.to_local(script.decide(shared.line, i)))
+            rewards[i].append(r)
+            if trunc:
+                return
+
+    run_threads(shared, [lambda i=i: agent(i) for i in range(3)], timeout=60)
+    return rewards
+
+
+def test_team_share_pays_every_loaders_rewards() -> None:
+    """Share 1: each loader's steps earn, between them, every reward of every loader; each
+    step what came in during it (its own included); 0.5 mixes the two step by step."""
+    own = team_share_rewards(0.0)
+    team = team_share_rewards(1.0)
+    half = team_share_rewards(0.5)
+    total = sum(map(sum, own))
+    assert total > 0 and any(r < 0 for rs in own for r in rs)  # blocking waits cost
+    for i in range(3):
+        assert len(own[i]) == len(team[i]) == len(half[i])
+        assert sum(team[i]) == pytest.approx(total)
+        assert team[i] != own[i]
+        assert half[i] == pytest.approx(
+            [0.5 * a + 0.5 * b for a, b in zip(own[i], team[i], strict=True)]
+        )
+    with pytest.raises(ValueError, match="exclude each other"):
+        RewardConfig(line_share=0.5, team_share=0.5)
+    from gantry_sb3.config.run import load_run_config
+
+    team = {"env": {"rewards": {"team_share": 1.0}}}
+    assert load_run_config("exp2-restricted", overrides=team).env.rewards.team_share == 1.0
+    for training in ({"mode": "alternating"}, {"sarl": True}):
+        with pytest.raises(ValueError, match="team_share needs threaded per-agent training"):
+            load_run_config("exp2-restricted", overrides={**team, "training": training})
+
+
 # ---------------------------------------------------------------------------- views and spaces
 @pytest.mark.parametrize("name", PRESETS)
 def test_check_env_every_preset_and_loader(name: str) -> None:

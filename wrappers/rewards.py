@@ -20,6 +20,12 @@ Line share (``line_share`` w, 0 by default): each loader's reward becomes
   independent learners play one common-payoff game instead of each scoring its own handling.
   The output counts every loader's deliveries, co-players' too; a loader's final, cut-off step
   (no completion of its own) still earns its share of what the line delivered during it.
+Team share (``team_share`` w, 0 by default; excludes the line share): each loader's reward
+  becomes (1 - w) * its own reward + w * the own rewards of every loader, its own included, that
+  came in since its previous request. With w = 1 the loaders again play one common-payoff game,
+  but the payoff is as dense as the own rewards (a load pays every loader at once, not only the
+  delivery several hand-overs later). Only the loaders whose rewards this calculator computes
+  count: on a shared line, the views, not the co-players.
 """
 
 from __future__ import annotations
@@ -47,6 +53,9 @@ class RewardCalculator:
         self._line = line
         self._share = config.line_share
         self._finished_at = [0] * n_loaders  # the line's delivered count at each loader's request
+        self._team = config.team_share
+        self._team_total = 0.0  # every own reward computed this episode
+        self._team_at = [0.0] * n_loaders  # that total at each loader's previous request
         by_type = [config.other] * len(RewardType)
         by_type[RewardType.LOAD] = config.load
         by_type[RewardType.UNLOAD] = config.unload
@@ -65,6 +74,8 @@ class RewardCalculator:
         """A new episode: no loader has a previous action."""
         self._last_kind = [Kind.IDLE] * len(self._last_kind)
         self._finished_at = [0] * len(self._finished_at)
+        self._team_total = 0.0
+        self._team_at = [0.0] * len(self._team_at)
 
     def reward(self, loader: int, completion: Completion | None) -> float:
         """Reward for ``loader``'s step ending now, whose own action reported ``completion``.
@@ -73,6 +84,11 @@ class RewardCalculator:
         nothing of its own). Without a line share, 0 before the first action.
         """
         own = self._own(loader, completion)
+        if self._team > 0:
+            self._team_total += own
+            team = self._team_total - self._team_at[loader]
+            self._team_at[loader] = self._team_total
+            return (1.0 - self._team) * own + self._team * team
         if self._share == 0:
             return own
         finished = self._line.finished  # type: ignore[union-attr]  (checked in __init__)

@@ -16,6 +16,7 @@ from pydantic import (
     NonNegativeFloat,
     PositiveFloat,
     field_validator,
+    model_validator,
 )
 
 
@@ -81,6 +82,21 @@ class RewardConfig(BaseModel):
         "reward + w * delivery reward * workpieces delivered during its step; 1: every loader "
         "earns the same (a common-payoff game); 0: the study's own rewards",
     )
+    team_share: float = Field(
+        default=0.0,
+        ge=0.0,
+        le=1.0,
+        description="share w of each loader's reward that is the team's: (1 - w) * own reward "
+        "+ w * the own rewards of every loader (its own included) that came in during its step; "
+        "1: a common payoff as dense as the own rewards; needs every loader to have a view "
+        "(threaded training); excludes line_share",
+    )
+
+    @model_validator(mode="after")
+    def _check_shares(self) -> RewardConfig:
+        if self.line_share > 0 and self.team_share > 0:
+            raise ValueError("line_share and team_share exclude each other: set one")
+        return self
 
 
 class EnvConfig(BaseModel):

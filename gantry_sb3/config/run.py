@@ -288,6 +288,15 @@ class RunConfig(_Strict):
                 )
         return self
 
+    @model_validator(mode="after")
+    def _check_team_share(self) -> RunConfig:
+        # The team's rewards are the views'; in the alternating mode the others are co-players
+        if self.env.rewards.team_share > 0 and (
+            self.training.mode == "alternating" or self.training.sarl
+        ):
+            raise ValueError("env.rewards.team_share needs threaded per-agent training")
+        return self
+
     @property
     def n_agents(self) -> int:
         """Models the run trains: one per loader, or one for the whole line (``training.sarl``)."""
