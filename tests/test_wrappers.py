@@ -541,13 +541,14 @@ def test_rewards_on_a_scripted_episode(function: str) -> None:
     assert counts[RewardType.INVALID] == 0
 
 
-def line_share_rewards(share: float) -> tuple[list[list[float]], int]:
-    """Two views of the three-loader line by FIFO's decisions, loader 2 a co-player: rewards."""
-    env = EnvConfig(episode_minutes=30, rewards=RewardConfig(line_share=share))
+def fifo_view_rewards(rewards: RewardConfig, n_views: int) -> tuple[list[list[float]], int]:
+    """The first ``n_views`` loaders of the three-loader line as views, by FIFO's decisions (the
+    rest co-players): each view's rewards, and the workpieces the line delivered."""
+    env = EnvConfig(episode_minutes=30, rewards=rewards)
     shared = SharedLine(preset("three-loaders-4x2"), env, seed=5)
-    views = [AgentView(shared, i) for i in range(2)]
-    script = FifoController()  # one for both views (one thread runs at a time): shared jobs
-    rewards: list[list[float]] = [[], []]
+    views = [AgentView(shared, i) for i in range(n_views)]
+    script = FifoController()  # one for all views (one thread runs at a time): shared jobs
+    got: list[list[float]] = [[] for _ in range(n_views)]
 
     def agent(i: int) -> None:
         view = views[i]
@@ -556,12 +557,17 @@ def line_share_rewards(share: float) -> tuple[list[list[float]], int]:
             script.reset(shared.line)
         while True:
             _, r, _, trunc, _ = view.step(view.actions.to_local(script.decide(shared.line, i)))
-            rewards[i].append(r)
+            got[i].append(r)
             if trunc:
                 return
 
-    run_threads(shared, [lambda: agent(0), lambda: agent(1)], timeout=60)
-    return rewards, shared.line.finished
+    run_threads(shared, [lambda i=i: agent(i) for i in range(n_views)], timeout=60)
+    return got, shared.line.finished
+
+
+def line_share_rewards(share: float) -> tuple[list[list[float]], int]:
+    """Two views of the three-loader line by FIFO's decisions, loader 2 a co-player: rewards."""
+    return fifo_view_rewards(RewardConfig(line_share=share), 2)
 
 
 def test_line_share_pays_the_lines_output() -> None:
@@ -588,25 +594,7 @@ def test_line_share_pays_the_lines_output() -> None:
 
 def team_share_rewards(share: float) -> list[list[float]]:
     """Every loader of the three-loader line a view, by FIFO's decisions: the rewards."""
-    env = EnvConfig(episode_minutes=30, rewards=RewardConfig(team_share=share))
-    shared = SharedLine(preset("three-loaders-4x2"), env, seed=5)
-    views = [AgentView(shared, i) for i in range(3)]
-    script = FifoController()
-    rewards: list[list[float]] = [[], [], []]
-
-    def agent(i: int) -> None:
-        view = views[i]
-        view.reset()
-        if i == 0:
-            script.reset(shared.line)
-        while True:
-            _, r, _, trunc, _ = view.step(view.actions.to_local(script.decide(shared.line, i)))
-            rewards[i].append(r)
-            if trunc:
-                return
-
-    run_threads(shared, [lambda i=i: agent(i) for i in range(3)], timeout=60)
-    return rewards
+    return fifo_view_rewards(RewardConfig(team_share=share), 3)[0]
 
 
 def test_team_share_pays_every_loaders_rewards() -> None:
