@@ -85,9 +85,7 @@ class RuleUntilLearning:
     coordinate both loaders as when the rule plays them all.
     """
 
-    def __init__(
-        self, player: ModelCoPlayer, rule: Controller, learning: Callable[[], bool]
-    ) -> None:
+    def __init__(self, player: Controller, rule: Controller, learning: Callable[[], bool]) -> None:
         self.player = player
         self.rule = rule
         self.learning = learning
