@@ -76,7 +76,8 @@ def test_alternating_co_players_play_the_guide_rule_until_their_warm_up(tmp_path
     from gantry_sb3.sim import FifoController
 
     cfg = tiny("alternating", alternate_episodes=1)
-    cfg = cfg.model_copy(update={"agent": cfg.agent.model_copy(update={"guide_rule": "fifo"})})
+    agent = {**cfg.agent.model_dump(), "guide_rule": "fifo"}
+    cfg = RunConfig.model_validate({**cfg.model_dump(), "agent": agent})  # validated, unlike a copy
     run = RunDirectory(tmp_path / "run")
     run.create()
     trainer = Trainer(cfg, run)

@@ -616,11 +616,11 @@ def test_team_share_pays_every_loaders_rewards() -> None:
         RewardConfig(line_share=0.5, team_share=0.5)
     from gantry_sb3.config.run import load_run_config
 
-    team = {"env": {"rewards": {"team_share": 1.0}}}
-    assert load_run_config("exp2-restricted", overrides=team).env.rewards.team_share == 1.0
+    shared = {"env": {"rewards": {"team_share": 1.0}}}
+    assert load_run_config("exp2-restricted", overrides=shared).env.rewards.team_share == 1.0
     for training in ({"mode": "alternating"}, {"sarl": True}):
         with pytest.raises(ValueError, match="team_share needs threaded per-agent training"):
-            load_run_config("exp2-restricted", overrides={**team, "training": training})
+            load_run_config("exp2-restricted", overrides={**shared, "training": training})
 
 
 # ---------------------------------------------------------------------------- views and spaces
