@@ -618,8 +618,13 @@ def test_team_share_pays_every_loaders_rewards() -> None:
 
     shared = {"env": {"rewards": {"team_share": 1.0}}}
     assert load_run_config("exp2-restricted", overrides=shared).env.rewards.team_share == 1.0
-    for training in ({"mode": "alternating"}, {"sarl": True}):
-        with pytest.raises(ValueError, match="team_share needs threaded per-agent training"):
+    for training, cause in (
+        ({"mode": "alternating"}, "mode is alternating"),
+        ({"sarl": True}, "sarl is on"),
+    ):
+        with pytest.raises(
+            ValueError, match=f"team_share needs threaded per-agent training .*{cause}"
+        ):
             load_run_config("exp2-restricted", overrides={**shared, "training": training})
 
 

@@ -294,7 +294,9 @@ class RunConfig(_Strict):
         if self.env.rewards.team_share > 0 and (
             self.training.mode == "alternating" or self.training.sarl
         ):
-            raise ValueError("env.rewards.team_share needs threaded per-agent training")
+            # Name the conflicting setting: it may come from the command line, not the file
+            other = "training.sarl is on" if self.training.sarl else "training.mode is alternating"
+            raise ValueError(f"env.rewards.team_share needs threaded per-agent training ({other})")
         return self
 
     @property
