@@ -11,8 +11,10 @@ from gymnasium import spaces
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from test_dqn import WorkedExampleEnv
+from typer.testing import CliRunner
 
-from gantry_sb3.config.run import AgentConfig
+from gantry_sb3.cli.app import app
+from gantry_sb3.config.run import AgentConfig, load_run_config
 from gantry_sb3.learning.dqn import MaskedDQN, MaskedReplayBuffer
 
 OBS = spaces.Box(-np.inf, np.inf, (1,), np.float32)
@@ -141,3 +143,16 @@ def test_model_and_config_pass_n_steps_on(tmp_path: Path) -> None:
         AgentConfig(n_steps=3, algo="maskable-ppo")
     with pytest.raises(ValueError, match="excludes munchausen_tau"):
         AgentConfig(n_steps=3, munchausen_tau=0.03)
+    # The single agent discounts per step: refused before a run directory is written
+    with pytest.raises(ValueError, match="single agent"):
+        load_run_config(
+            "exp2-restricted", overrides={"agent": {"n_steps": 3}, "training": {"sarl": True}}
+        )
+    config = tmp_path / "line.yaml"
+    config.write_text("agent:\n  n_steps: 3\n")
+    run_dir = tmp_path / "run"
+    r = CliRunner().invoke(app, ["train", "-c", str(config), "--sarl", "--run-dir", str(run_dir)])
+    assert r.exit_code == 2, r.output
+    assert "agent.n_steps needs duration discounting" in r.output, r.output
+    assert len(r.output.strip().splitlines()) == 1
+    assert not run_dir.exists()

@@ -289,6 +289,17 @@ class RunConfig(_Strict):
         return self
 
     @model_validator(mode="after")
+    def _check_single_agent_steps(self) -> RunConfig:
+        # The single agent discounts each step by γ, as in the study (the trainer turns
+        # duration_discount off for it), and n-step sums are discounted by durations
+        if self.training.sarl and self.agent.n_steps > 1:
+            raise ValueError(
+                "agent.n_steps needs duration discounting, which the single agent "
+                "(training.sarl) does not use: it discounts each step by gamma"
+            )
+        return self
+
+    @model_validator(mode="after")
     def _check_team_share(self) -> RunConfig:
         # The team's rewards are the views'; in the alternating mode the others are co-players
         if self.env.rewards.team_share > 0 and (
