@@ -148,6 +148,9 @@ def test_model_and_config_pass_n_steps_on(tmp_path: Path) -> None:
         load_run_config(
             "exp2-restricted", overrides={"agent": {"n_steps": 3}, "training": {"sarl": True}}
         )
+    # ... unless it is told to discount by durations
+    told = {"agent": {"n_steps": 3, "duration_discount": True}, "training": {"sarl": True}}
+    assert load_run_config("exp2-restricted", overrides=told).duration_discount
     config = tmp_path / "line.yaml"
     config.write_text("agent:\n  n_steps: 3\n")
     run_dir = tmp_path / "run"

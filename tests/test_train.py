@@ -220,6 +220,26 @@ def test_other_learners_and_single_agent_write_a_run(tmp_path: Path, algo: str, 
         )
 
 
+@pytest.mark.parametrize(("setting", "discounted"), [(None, False), (True, True)])
+def test_single_agent_discounts_per_step_unless_told(
+    tmp_path: Path, setting: bool | None, discounted: bool
+) -> None:
+    # Unset, the single agent discounts by γ per step as in the study; set, by γ^d
+    over = {k: dict(v) for k, v in TINY.items()}
+    over["agent"]["duration_discount"] = setting
+    over["training"].update({"episodes": 2, "sarl": True})
+    cfg = load_run_config("exp2-restricted", overrides=over)
+    assert cfg.duration_discount is discounted
+    model = load_model("dqn", train(cfg, tmp_path / "run").model_path(0, "final"))
+    assert model.duration_discount is discounted
+    assert model.replay_buffer.gamma == (cfg.agent.gamma if discounted else None)
+    # The per-loader learners discount by γ^d unless it is switched off
+    per_loader = load_run_config("exp2-restricted")
+    assert per_loader.agent.duration_discount is None and per_loader.duration_discount
+    off = load_run_config("exp2-restricted", overrides={"agent": {"duration_discount": False}})
+    assert not off.duration_discount
+
+
 # ---- the options of `train`, resolved without training (gantry_sb3.config.train_options) ----
 def test_agents_alone_pick_the_default_line_and_budget() -> None:
     from gantry_sb3.config.train_options import AGENT_PRESETS, DEFAULT_EPISODES, plan_training

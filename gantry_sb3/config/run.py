@@ -62,7 +62,11 @@ class AgentConfig(_Strict):
     buffer_size: PositiveInt = 100_000
     learning_starts: NonNegativeInt = 10_000
     net_arch: list[PositiveInt] = Field(default_factory=lambda: [32, 32, 32])
-    duration_discount: bool = True
+    duration_discount: bool | None = Field(
+        default=None,
+        description="discount each step by gamma^d, d its simulated duration; false: gamma per "
+        "step; null: on, but off for the single agent (training.sarl), as in the study",
+    )
     epsilon_decay: float | None = Field(
         default=0.99311, gt=0, lt=1, description="λ per episode; null: SB3's linear schedule"
     )
@@ -189,7 +193,9 @@ class AgentConfig(_Strict):
             raise ValueError(f"average_episodes needs algo dqn, not {self.algo}")
         if self.n_steps > 1 and self.algo != "dqn":
             raise ValueError(f"n_steps needs algo dqn, not {self.algo}")
-        if self.n_steps > 1 and (self.munchausen_tau is not None or not self.duration_discount):
+        if self.n_steps > 1 and (
+            self.munchausen_tau is not None or self.duration_discount is False
+        ):
             raise ValueError("n_steps needs duration_discount and excludes munchausen_tau")
         if self.hysteresis is not None and self.algo != "dqn":
             raise ValueError(f"hysteresis needs algo dqn, not {self.algo}")
@@ -290,12 +296,11 @@ class RunConfig(_Strict):
 
     @model_validator(mode="after")
     def _check_single_agent_steps(self) -> RunConfig:
-        # The single agent discounts each step by γ, as in the study (the trainer turns
-        # duration_discount off for it), and n-step sums are discounted by durations
-        if self.training.sarl and self.agent.n_steps > 1:
+        # n-step sums are discounted by durations; unset, the single agent discounts per step
+        if self.agent.n_steps > 1 and not self.duration_discount:
             raise ValueError(
                 "agent.n_steps needs duration discounting, which the single agent "
-                "(training.sarl) does not use: it discounts each step by gamma"
+                "(training.sarl) leaves off unless agent.duration_discount is true"
             )
         return self
 
@@ -309,6 +314,14 @@ class RunConfig(_Strict):
             other = "training.sarl is on" if self.training.sarl else "training.mode is alternating"
             raise ValueError(f"env.rewards.team_share needs threaded per-agent training ({other})")
         return self
+
+    @property
+    def duration_discount(self) -> bool:
+        """Whether the run's models discount by γ^d: ``agent.duration_discount``, or unset, on
+        for the per-loader learners and off for the single agent (γ per step, as in the study)."""
+        if self.agent.duration_discount is None:
+            return not self.training.sarl
+        return self.agent.duration_discount
 
     @property
     def n_agents(self) -> int:

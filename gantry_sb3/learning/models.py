@@ -65,7 +65,8 @@ def build_model(
             train_freq=1 if study_cadence else agent.train_freq,
             gradient_steps=1,
             penalty=penalty,
-            duration_discount=agent.duration_discount
+            # unset in both: on, as for a per-loader learner (RunConfig resolves the single agent's)
+            duration_discount=agent.duration_discount is not False
             if duration_discount is None
             else duration_discount,
             gradient_step_prob=agent.gradient_step_prob,

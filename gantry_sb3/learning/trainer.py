@@ -355,11 +355,12 @@ class Trainer:
         return f"cannot write {writing or root}: {reason}{where}; {after}"
 
     def _run_single_agent(self) -> EpisodeRecorder:
-        """The single-agent reference: one model over the global view, γ per step as in the study."""
+        """The single-agent reference: one model over the global view (γ per step as in the
+        study unless ``agent.duration_discount`` is set)."""
         cfg = self.cfg
         view = GlobalView(cfg.line, cfg.env, seed=self._line_seed(), rule=self._rule())
         env = _vec(view)
-        model = self._model(0, env, duration_discount=False)
+        model = self._model(0, env, duration_discount=cfg.duration_discount)
         recorder = self._recorder([model], view.n_loaders)
         cb = self._callback(0, recorder, view.action_names)
         error = None
