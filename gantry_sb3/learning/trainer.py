@@ -116,7 +116,7 @@ class Trainer:
         self._shared: list[SharedLine] = []
 
     # ---- building ---------------------------------------------------------------------------
-    def _model(self, i: int, env: DummyVecEnv, **kw: Any) -> BaseAlgorithm:
+    def _model(self, i: int, env: DummyVecEnv) -> BaseAlgorithm:
         cfg = self.cfg
         if self.checkpoint is not None:
             path = self.checkpoint.model_path(i)
@@ -136,7 +136,8 @@ class Trainer:
             seed=cfg.training.seed + i,
             tensorboard_log=self.run_dir.tensorboard,
             episodes=cfg.training.episodes,
-            **kw,
+            # resolved by the run: unset, off for the single agent only
+            duration_discount=cfg.duration_discount,
         )
 
     def _rule(self) -> RuleAdvisor | None:
@@ -360,7 +361,7 @@ class Trainer:
         cfg = self.cfg
         view = GlobalView(cfg.line, cfg.env, seed=self._line_seed(), rule=self._rule())
         env = _vec(view)
-        model = self._model(0, env, duration_discount=cfg.duration_discount)
+        model = self._model(0, env)
         recorder = self._recorder([model], view.n_loaders)
         cb = self._callback(0, recorder, view.action_names)
         error = None
