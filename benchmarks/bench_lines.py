@@ -9,7 +9,13 @@ whose validated best beats the better rule; the summary checks the issue's targe
     python benchmarks/bench_lines.py                       # everything: many hours on 2 cores
     python benchmarks/bench_lines.py --only generated      # the generated lines only
     python benchmarks/bench_lines.py --only g3-stoch-fail exp2-restricted --seeds 1
-    python benchmarks/bench_lines.py --agent warmup_rule=heuristic   # an ablation, own --out
+    python benchmarks/bench_lines.py --agent n_steps=3     # an ablation, own --out
+    python benchmarks/bench_lines.py --learner study       # the study's DQN
+
+Every entry trains the default learner, the guided one (``agent.defaults: guided``, on the
+presets too, which pin the study's), with its guard applied after training to a copy of the
+run (``--guard``, on with it), so that the table holds the models before and after the guard;
+``--agent``, ``--env`` and ``--training`` lay key=value overrides over it.
 
 The generated lines are drawn by ``gantry_sb3.sim.generator`` from fixed seeds with pinned
 features (3- and 4-loader lines, stochastic ones, ones with failures, overlapping areas); they
@@ -42,6 +48,7 @@ import suite
 
 from gantry_sb3.config.files import load_preset, preset_names, validate_section
 from gantry_sb3.config.line import LineConfig
+from gantry_sb3.config.run import GUIDED_AGENT, GUIDED_RULE_HINT
 from gantry_sb3.sim.ceiling import expected_ceiling
 from gantry_sb3.sim.generator import describe, generate_line, line_file_mapping
 
@@ -86,6 +93,19 @@ def write_generated(out: Path) -> dict[str, Path]:
             path.write_text(text)
         paths[name] = path
     return paths
+
+
+def learner_overrides(learner: str) -> dict[str, dict[str, Any]]:
+    """The config values that train ``learner`` on every entry, the presets included.
+
+    guided: the guided defaults, with the guard off in training (the benchmark guards a copy of
+    each run, to report the models before and after); study: the study's DQN."""
+    if learner == "study":
+        return {"agent": {"defaults": "study"}}
+    return {
+        "agent": {**GUIDED_AGENT, "rule_guard": False},
+        "env": {"rule_hint": list(GUIDED_RULE_HINT)},
+    }
 
 
 def parse_overrides(items: list[str], section: str) -> dict[str, dict[str, Any]]:
@@ -325,6 +345,13 @@ def main() -> None:
     p.add_argument(
         "--extra", nargs="*", default=[], help="more presets to run (e.g. sarl-1-loader)"
     )
+    p.add_argument(
+        "--learner",
+        choices=["guided", "study"],
+        default="guided",
+        help="guided: the default learner, on every entry (the presets pin the study's); "
+        "study: the study's DQN",
+    )
     p.add_argument("--agent", nargs="*", default=[], help="agent overrides key=value (ablations)")
     p.add_argument("--env", nargs="*", default=[], help="env overrides key=value (ablations)")
     p.add_argument(
@@ -333,8 +360,10 @@ def main() -> None:
     p.add_argument("--fresh", action="store_true")
     p.add_argument(
         "--guard",
-        action="store_true",
-        help="judge each run's models after `gantry-sb3 guard` (calibrated on a copy of the run)",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="judge each run's models after `gantry-sb3 guard` (calibrated on a copy of the run); "
+        "default: on for the guided learner",
     )
     p.add_argument(
         "--report", action="store_true", help="write the table of the finished runs; train none"
@@ -345,15 +374,16 @@ def main() -> None:
     if args.seeds < 1 or args.jobs < 1 or args.val_episodes < 1 or args.budget <= 0:
         p.error("--seeds, --jobs and --val-episodes at least 1, --budget > 0")
     args.max_episodes = 0  # suite.entry_config: no cap
+    if args.guard is None:
+        args.guard = args.learner == "guided"
     unknown = sorted(set(args.extra) - set(preset_names()))
     if unknown:
         p.error(f"--extra: no preset named {', '.join(unknown)}")
     out = Path(args.out)
-    overrides = {
-        **parse_overrides(args.agent, "agent"),
-        **parse_overrides(args.env, "env"),
-        **parse_overrides(args.training, "training"),
-    }
+    overrides = learner_overrides(args.learner)
+    for section, items in (("agent", args.agent), ("env", args.env), ("training", args.training)):
+        for key, values in parse_overrides(items, section).items():
+            overrides[key] = {**overrides.get(key, {}), **values}
     lines = write_generated(out)
     entries = [
         suite.Entry(name, str(path), "generated", overrides, study=describe_file(path))

@@ -221,3 +221,27 @@ def test_overrides_keep_a_presets_other_nested_values() -> None:
     rewards = data["env"]["rewards"]
     assert rewards["line_share"] == 1.0
     assert rewards["drive_penalty"] != "none"
+
+
+def test_the_line_benchmark_trains_the_default_learner_on_presets_too(tmp_path: Path) -> None:
+    from gantry_sb3.config.run import GUIDED_AGENT, RunConfig, load_run_config
+
+    bench_lines = _load_benchmark("bench_lines")
+    line = str(bench_lines.write_generated(tmp_path)["g2-det-disjoint"])
+    default = load_run_config(config=line)  # no agent settings: the default learner
+
+    def resolved(entry: str, learner: str) -> RunConfig:
+        e = suite.Entry(entry, entry, "preset", bench_lines.learner_overrides(learner))
+        return RunConfig(**suite.entry_config(e, _args(tmp_path))[0])
+
+    # The presets pin the study's defaults; the benchmark trains the guided learner on them,
+    # with its guard after training (on a copy of the run) instead of in it
+    for entry in (line, "exp2-restricted", "products-three-loaders"):
+        cfg = resolved(entry, "guided")
+        assert {k: getattr(cfg.agent, k) for k in GUIDED_AGENT} == {
+            **GUIDED_AGENT,
+            "rule_guard": False,
+        }
+        assert cfg.env.rule_hint == default.env.rule_hint
+    assert resolved(line, "guided").agent == default.agent.model_copy(update={"rule_guard": False})
+    assert not resolved(line, "study").agent.guided

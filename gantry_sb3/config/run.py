@@ -30,13 +30,41 @@ MAX_SEED = 2**31 - 1
 # throughput (``training.best_window``) and the last.
 SavedModel = Literal["best", "final"]
 
+# The learner issue 12's 3-seed measurements chose (docs/results-lines.md): the study's DQN
+# started from the better rule and then let go, with the rule guard after training. The agent
+# fields a config leaves unset take these values unless ``agent.defaults`` is ``study``.
+GUIDED_AGENT: dict[str, Any] = {
+    "guide_rule": "auto",
+    "pretrain_steps": 2000,
+    "margin_loss_weight": 1.0,
+    "margin_loss_final": 0.0,
+    "margin_anneal_episodes": 300,
+    "rule_share": 0.5,
+    "rule_guard": True,
+}
+# ... and the observation it was measured with (env.rule_hint), unless the config sets its own.
+GUIDED_RULE_HINT = ("fifo", "heuristic")
+
 
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class AgentConfig(_Strict):
-    """The learner of each loader. Defaults are the study's."""
+    """The learner of each loader.
+
+    With ``defaults: guided`` (the default for ``algo: dqn``) the fields left unset take
+    :data:`GUIDED_AGENT`'s values, unless ``guide_rule`` is ``none``; with ``defaults: study``
+    (the presets' choice, and any other algo's) they take the study's, the fields' own defaults.
+    """
+
+    defaults: Literal["guided", "study"] = Field(
+        default="guided",
+        description="where the unset agent fields take their values: guided, the rule-guided "
+        "DQN with the rule guard that issue 12's measurements chose (GUIDED_AGENT, and "
+        "env.rule_hint [fifo, heuristic]; algo dqn only, the default there); study, the "
+        "study's DQN (the field defaults below; the default for every other algo)",
+    )
 
     algo: Literal["dqn", "maskable-ppo", "sb3-dqn"] = Field(
         default="dqn",
@@ -182,6 +210,32 @@ class AgentConfig(_Strict):
     ppo_n_steps: PositiveInt = 1024
     ppo_batch_size: PositiveInt = 64
 
+    @model_validator(mode="before")
+    @classmethod
+    def _fill_defaults(cls, data: Any) -> Any:
+        # Explicit fields win; the resolved values are dumped whole, so a run's config.yaml
+        # trains the same whatever the defaults become.
+        if not isinstance(data, dict):
+            return data
+        algo = data.get("algo", "dqn")
+        chosen = data.get("defaults")
+        if chosen is None:
+            chosen = "guided" if algo == "dqn" else "study"
+        elif chosen == "guided" and algo != "dqn":
+            raise ValueError(
+                f"defaults guided is the rule-guided DQN and needs algo dqn, not {algo}; "
+                "set defaults: study"
+            )
+        data = {**data, "defaults": chosen}
+        if chosen == "guided" and data.get("guide_rule", GUIDED_AGENT["guide_rule"]) != "none":
+            data = {**GUIDED_AGENT, **data}
+        return data
+
+    @property
+    def guided(self) -> bool:
+        """Whether the guided defaults apply: ``defaults: guided`` and a guide rule."""
+        return self.defaults == "guided" and self.guide_rule != "none"
+
     @model_validator(mode="after")
     def _check_learning_rate_final(self) -> AgentConfig:
         # Only MaskedDQN counts training episodes, which the fall runs over.
@@ -280,6 +334,25 @@ class RunConfig(_Strict):
     env: EnvConfig = EnvConfig()
     agent: AgentConfig = AgentConfig()
     training: TrainingConfig = TrainingConfig()
+
+    @model_validator(mode="before")
+    @classmethod
+    def _fill_rule_hint(cls, data: Any) -> Any:
+        # The guided learner reads the rules' advice (and its guard needs it): an env that
+        # does not name its own rule_hint takes both rules.
+        if not isinstance(data, dict):
+            return data
+        agent = data.get("agent", {})
+        agent = agent if isinstance(agent, AgentConfig) else AgentConfig(**(agent or {}))
+        if not agent.guided:
+            return data
+        env = data.get("env", {})
+        if isinstance(env, EnvConfig):
+            if "rule_hint" not in env.model_fields_set:
+                env = env.model_copy(update={"rule_hint": GUIDED_RULE_HINT})
+        elif isinstance(env, dict) and "rule_hint" not in env:
+            env = {**env, "rule_hint": GUIDED_RULE_HINT}
+        return {**data, "agent": agent, "env": env}
 
     @model_validator(mode="after")
     def _check_guard_advice(self) -> RunConfig:

@@ -138,6 +138,14 @@ def plan_training(options: TrainOptions) -> TrainingPlan:
     if agents is not None and len(cfg.line.loaders) != agents:
         raise ConfigError(f"--agents {agents} but the line has {len(cfg.line.loaders)} loaders")
     notes = []
+    if cfg.agent.guided:
+        a = cfg.agent
+        notes.append(
+            f"learner: the guided DQN (agent.defaults: guided): guide rule {a.guide_rule}, "
+            f"rule hint {'+'.join(cfg.env.rule_hint) or 'none'}, "
+            f"rule guard {'on' if a.rule_guard else 'off'} "
+            "(agent.defaults: study trains the study's DQN)"
+        )
     if default_budget:
         study = load_run_config(preset).training.episodes
         notes.append(

@@ -12,6 +12,7 @@ env:
   # restricted work areas
   restrictions: {enabled: [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 13]}
 agent:
+  defaults: study  # the study's DQN, which this preset's figures are of
   epsilon_decay: 0.99311
 training:
   episodes: 2500

@@ -11,6 +11,7 @@ env:
   restrictions: {enabled: [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13]}
   rewards: {function: graduated}
 agent:
+  defaults: study  # the study's DQN, which this preset's figures are of
   epsilon_decay: 0.99311
 training:
   episodes: 2500

@@ -11,6 +11,7 @@ env:
   # the study does not say whether its exp. 6 used rule 12 (on by default)
   restrictions: {enabled: [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 13]}
 agent:
+  defaults: study  # the study's DQN, which this preset's figures are of
   epsilon_decay: 0.99311
 training:
   episodes: 2500

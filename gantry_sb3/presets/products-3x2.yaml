@@ -11,3 +11,5 @@ line:
 env:
   episode_minutes: 20
   restrictions: {enabled: [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13]}
+agent:
+  defaults: study  # the study's DQN, which this preset's figures are of

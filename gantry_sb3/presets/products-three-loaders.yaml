@@ -21,6 +21,7 @@ line:
 env:
   rule_hint: [fifo, heuristic]
 agent:
+  defaults: study  # the fields below on the study's defaults, as its figures were measured
   guide_rule: auto
   pretrain_steps: 2000
   margin_loss_weight: 1.0

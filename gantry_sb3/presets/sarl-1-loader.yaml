@@ -7,6 +7,7 @@ line:
 env:
   episode_minutes: 20
 agent:
+  defaults: study  # the study's DQN, which this preset's figures are of
   epsilon_decay: 0.99311
   duration_discount: false
 training:

@@ -6,3 +6,5 @@ line:
     - {area: [Conveyor_In, Station_D]}
     - {area: [Station_C, Station_F]}
     - {area: [Station_E, Conveyor_Out]}
+agent:
+  defaults: study  # the study's DQN, which this preset's figures are of
