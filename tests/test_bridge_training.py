@@ -7,6 +7,7 @@ modes and on resume; an abandoned episode is dropped without a trace in the metr
 from __future__ import annotations
 
 import csv
+import json
 import threading
 import time
 from collections.abc import Callable
@@ -113,6 +114,35 @@ def test_http_training_gives_the_in_process_metrics(tmp_path: Path, mode: str) -
         assert run.model_path(i, "final").is_file() and run.model_path(i, "best").is_file()
     assert (run.root / "checkpoint" / "state.json").is_file()
     assert any(run.tensorboard.rglob("events.out.tfevents.*"))
+
+
+def guided_small() -> RunConfig:
+    over = {**SMALL, "agent": {**SMALL["agent"], "defaults": "guided", "pretrain_steps": 20}}
+    over["training"] = {**SMALL["training"], "guard_minutes": 1.0}
+    cfg = load_run_config("exp2-restricted", None, over)
+    assert cfg.agent.guided and cfg.agent.rule_guard and cfg.env.rule_hint
+    return cfg
+
+
+def test_the_guided_default_trains_over_http_and_guards_its_models(tmp_path: Path) -> None:
+    # The default learner asks the rules at every decision, on the mirrored state, and
+    # calibrates its guard after training on the built-in line, as the validations do
+    run = over_http(guided_small(), tmp_path / "http")
+    assert len(rows(run)) == 20
+    guard = json.loads((run.root / "guard.json").read_text())
+    assert set(guard) == {"best", "final"}
+    for i in range(2):
+        assert run.model_path(i, "final").is_file() and run.model_path(i, "best").is_file()
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="the rules' advice on the bridge's mirrored state is not yet the built-in line's: "
+    "with the heuristic's advice, or FIFO's actions as the warm-up, the runs part (2026-12-24)",
+)
+def test_the_guided_default_learns_over_http_as_in_process(tmp_path: Path) -> None:
+    cfg = guided_small()
+    assert rows(over_http(cfg, tmp_path / "http")) == rows(in_process(cfg, tmp_path / "in"))
 
 
 def test_http_training_resumes_like_in_process(tmp_path: Path) -> None:
