@@ -135,14 +135,13 @@ def test_the_guided_default_trains_over_http_and_guards_its_models(tmp_path: Pat
         assert run.model_path(i, "final").is_file() and run.model_path(i, "best").is_file()
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="the rules' advice on the bridge's mirrored state is not yet the built-in line's: "
-    "with the heuristic's advice, or FIFO's actions as the warm-up, the runs part (2026-12-24)",
-)
 def test_the_guided_default_learns_over_http_as_in_process(tmp_path: Path) -> None:
+    # The rules read the mirrored state (a driving loader's occupancy among it): their advice,
+    # hence the warm-up, the margin loss and the hint, must be the built-in line's
     cfg = guided_small()
-    assert rows(over_http(cfg, tmp_path / "http")) == rows(in_process(cfg, tmp_path / "in"))
+    run = over_http(cfg, tmp_path / "http")
+    assert rows(run) == rows(in_process(cfg, tmp_path / "in"))
+    assert (run.root / "guard.json").read_text() == (tmp_path / "in" / "guard.json").read_text()
 
 
 def test_http_training_resumes_like_in_process(tmp_path: Path) -> None:

@@ -1098,18 +1098,44 @@ class ExternalLine:
 
     def occupied(self, i: int) -> tuple[int, int]:
         """Standing: its station. Driving: its station to its target, short of the neighbours'
-        stations (the twin does not say how far it has come)."""
+        stations; once a drive from where it was answered has departed (after the drive
+        overhead), the stations it has passed since, at the line's nominal passing times
+        (:meth:`LineLayout.leg`), are left behind, as on the built-in line (the twin does not
+        say how far it has come)."""
         pos = self._pos[i]
         if self._kind[i] != DRIVE or self._blocked[i] or not self._valid[i]:
             return pos, pos
         target = self._target[i]
         if target > pos:
             right = i + 1
-            hi = min(target, self._pos[right] - 1) if right < self.n_loaders else target
-            return pos, max(hi, pos)
-        left = i - 1
-        lo = max(target, self._pos[left] + 1) if left >= 0 else target
-        return min(lo, pos), pos
+            stop = max(min(target, self._pos[right] - 1) if right < self.n_loaders else target, pos)
+        else:
+            left = i - 1
+            stop = min(max(target, self._pos[left] + 1) if left >= 0 else target, pos)
+        entering = self._entering(i, pos, stop)
+        return (entering, stop) if stop >= pos else (stop, entering)
+
+    def _entering(self, i: int, pos: int, stop: int) -> int:
+        """The station loader ``i``'s drive from ``pos`` towards ``stop`` enters now: the first
+        ahead not yet passed (strictly); ``pos`` itself before it departs. A drive that went on
+        from a stop on the way (at ``pos``, not where it was answered) departed its stop when
+        the twin's planned end says, if it sent one; else its progress is unknown (``pos``)."""
+        if stop == pos:
+            return pos
+        leg = self.layout.leg(pos, stop)
+        if self._start_pos[i] == pos:
+            departs = self._start[i] + self._episode_config.drive_overhead
+        elif self._end_given[i] is not None and stop == self._target[i]:
+            departs = self._end_given[i] - leg[stop]
+        else:
+            return pos
+        if self.time < departs:
+            return pos
+        d = 1 if stop > pos else -1
+        x = pos + d
+        while x != stop and departs + leg[x] <= self.time:
+            x += d
+        return x
 
     def action_end(self, i: int) -> float:
         """The twin's planned end if it sent one; else from the answered action's start and
