@@ -105,3 +105,27 @@ def test_train_says_which_learner_it_trains(tmp_path: Path) -> None:
     assert any("guided DQN" in note and "rule guard on" in note for note in plan.notes)
     study = plan_training(TrainOptions(config=config_file(tmp_path, agent={"defaults": "study"})))
     assert not any("guided" in note for note in study.notes)
+
+
+def test_models_of_another_env_section_are_refused_with_the_reason(tmp_path: Path) -> None:
+    from types import SimpleNamespace
+
+    from gymnasium import spaces
+
+    from gantry_sb3.learning.evaluation import check_spaces
+    from gantry_sb3.wrappers import AgentView, SharedLine
+
+    guided = load_run_config(config=config_file(tmp_path))
+    study = load_run_config(config=config_file(tmp_path, agent={"defaults": "study"}))
+    shared = SharedLine(guided.line, guided.env, seed=0)
+    views = [AgentView(shared, i) for i in range(2)]
+    # Models with the guided default's spaces (the rule hint in the observation)
+    models = [
+        SimpleNamespace(observation_space=v.observation_space, action_space=v.action_space)
+        for v in views
+    ]
+    assert all(isinstance(m.action_space, spaces.Discrete) for m in models)
+    check_spaces(models, guided.line, guided.env, sarl=False)
+    with pytest.raises(ConfigError, match=r"agent 0: .*env\.rule_hint.*config\.yaml") as err:
+        check_spaces(models, study.line, study.env, sarl=False)
+    assert "\n" not in str(err.value)

@@ -199,9 +199,17 @@ def check_spaces(
     for i, (model, (n_obs, n_act)) in enumerate(zip(models, per_agent, strict=True)):
         got_obs, got_act = _spaces(model)
         if (got_obs, got_act) != (n_obs, n_act):
+            # Same actions, other observations: most often another env section (the rule
+            # hint the guided default adds, the observation kind) than the one trained with
+            why = (
+                "; the observation follows env.observation and env.rule_hint: give the config "
+                "the models were trained with (their run's config.yaml)"
+                if got_act == n_act
+                else ""
+            )
             raise ConfigError(
                 f"agent {i}: model has {got_obs} observations and {got_act} actions, "
-                f"the line's loader {i + 1} needs {n_obs} and {n_act}"
+                f"the line's loader {i + 1} needs {n_obs} and {n_act}{why}"
             )
 
 
