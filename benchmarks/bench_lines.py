@@ -382,8 +382,7 @@ def main() -> None:
     out = Path(args.out)
     overrides = learner_overrides(args.learner)
     for section, items in (("agent", args.agent), ("env", args.env), ("training", args.training)):
-        for key, values in parse_overrides(items, section).items():
-            overrides[key] = {**overrides.get(key, {}), **values}
+        overrides = suite.merged(overrides, parse_overrides(items, section))
     lines = write_generated(out)
     entries = [
         suite.Entry(name, str(path), "generated", overrides, study=describe_file(path))
