@@ -49,7 +49,7 @@ class AgentView(gym.Env):
 
     def __init__(self, shared: SharedLine, loader: int, rule: RuleAdvisor | None = None) -> None:
         super().__init__()
-        shared.register(loader)
+        shared.register(loader, at_end=self._episode_ended)
         self.shared = shared
         self.loader = loader
         line = shared.line
@@ -67,20 +67,22 @@ class AgentView(gym.Env):
         self._t_request = 0.0
         self._in_episode = False
         self._end_pending = False  # reset returned without a turn (closed, or no request)
+        # What the line had this view build at the episode end (_episode_ended): the final
+        # step's return, or reset's if the episode ended before the loader's first request
+        self._ended: tuple[Any, ...] | None = None
 
     # ------------------------------------------------------------------ gymnasium API
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
+        self._ended = None
         self._in_episode = self.shared.reset_turn(self.loader, seed)
         self._end_pending = not self._in_episode
-        line = self._line
-        self._t_request = line.time
-        decision = self.decision
-        obs = decision.observe()
-        info = decision.mask_info({"sim_time": line.time})
-        return obs, decision.advise(info) if self._in_episode else info
+        ended, self._ended = self._ended, None
+        if ended is not None:
+            return ended  # type: ignore[return-value]  (the episode ended before its first turn)
+        return self._first_request()
 
     def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         n = self._n_actions
@@ -103,16 +105,11 @@ class AgentView(gym.Env):
             obs = decision.observe()
             info = decision.advise(decision.request_info(c.step_seconds, c))
             return obs, reward, False, False, info
-        # Episode end (or stop). An action that completed exactly at the end keeps its reward;
-        # one still running is unfinished and earns nothing of its own (a line share still
-        # counts what the line delivered during the step).
         self._in_episode = False
-        if shared.stopped:
-            done, reward = None, 0.0
-        else:
-            done = line.pending_completion(i)
-            reward = self._rewards.reward(i, done)
-        return decision.observe(), reward, False, True, self._end_info(done)
+        ended, self._ended = self._ended, None
+        if ended is not None:
+            return ended  # type: ignore[return-value]  (built by the line at the end)
+        return self._final_step()  # a stop, or another view's reset that cut the episode short
 
     @property
     def n_loaders(self) -> int:
@@ -141,6 +138,32 @@ class AgentView(gym.Env):
         return self.decision.penalty_vector()
 
     # ------------------------------------------------------------------ internals
+    def _first_request(self) -> tuple[np.ndarray, dict[str, Any]]:
+        """reset's return: the observation at the loader's first request (or at the end)."""
+        line = self._line
+        self._t_request = line.time
+        decision = self.decision
+        obs = decision.observe()
+        info = decision.mask_info({"sim_time": line.time})
+        return obs, decision.advise(info) if self._in_episode else info
+
+    def _final_step(self) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """step's return at the episode end (or a stop). An action that completed exactly at
+        the end keeps its reward; one still running is unfinished and earns nothing of its own
+        (a line share still counts what the line delivered during the step)."""
+        i = self.loader
+        if self.shared.stopped:
+            done, reward = None, 0.0
+        else:
+            done = self._line.pending_completion(i)
+            reward = self._rewards.reward(i, done)
+        return self.decision.observe(), reward, False, True, self._end_info(done)
+
+    def _episode_ended(self) -> None:
+        """The line's episode ended: build this view's final transition now (the line calls
+        it for every view in loader order, see :meth:`SharedLine.register`)."""
+        self._ended = self._final_step() if self._in_episode else self._first_request()
+
     def _end_info(self, done: Completion | None = None) -> dict[str, Any]:
         line = self._line
         info = self.decision.request_info(line.time - self._t_request, done)

@@ -15,12 +15,15 @@ runs request by request:
 So with one thread per view exactly one thread runs at a time, in the order the line's requests
 dictate, and a fixed seed gives the same transitions every run.
 
-Episodes end together: the view whose advance reaches the end time marks the episode over and
-wakes the others; every pending ``step`` returns ``truncated=True``. A request that falls
-exactly on the end time is not served: the episode ends on it, and that view's final transition
+Episodes end together: the view whose advance reaches the end time has every view build its
+final transition, in loader order, then marks the episode over and wakes the others; every
+pending ``step`` returns ``truncated=True``. (Built in one order, the final transitions do not
+depend on which woken thread runs first: the rule hints and the team share read shared state.)
+A request that falls exactly on the end time is not served: the episode ends on it, and that view's final transition
 keeps the reward of the action completed there. Reset is a barrier: the line is reset when every
 view has asked for it, then runs to the first request of a view loader (requests at t=0 are
-served left to right), and each view's ``reset`` returns at its own turn.
+served left to right), and each view's ``reset`` returns at its own turn. Seeds passed to the
+views' resets apply as the episode starts, in loader order.
 
 Stopping: :meth:`SharedLine.close` makes every waiting and later ``reset``/``step`` return
 promptly (``truncated=True``); :meth:`SharedLine.abort` makes them raise
@@ -31,7 +34,7 @@ finished agent's loader to a co-player, so the remaining views go on.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 
 import numpy as np
 
@@ -74,6 +77,8 @@ class SharedLine:
             self._check_loader(i)
             self.episode.players[i] = player
         self._seeds = np.random.default_rng(seed)
+        self._reset_seeds: dict[int, int] = {}  # seeds passed to the views' coming resets
+        self._at_end: dict[int, Callable[[], None]] = {}  # per view: builds its final transition
         self.turns = Turns()
 
     # ------------------------------------------------------------------ setup
@@ -91,11 +96,18 @@ class SharedLine:
         if not 0 <= loader < self.line.n_loaders:
             raise ValueError(f"loader {loader} out of range 0..{self.line.n_loaders - 1}")
 
-    def register(self, loader: int) -> None:
-        """A view of ``loader`` joins (before the first reset); its requests go to that view."""
+    def register(self, loader: int, at_end: Callable[[], None] | None = None) -> None:
+        """A view of ``loader`` joins (before the first reset); its requests go to that view.
+
+        ``at_end()`` is called when an episode ends, for every view in loader order, in the
+        thread that ran the line to the end and before any waiting view wakes: the view builds
+        its final transition there (see :meth:`_advance`).
+        """
         self._check_loader(loader)
         self.turns.register(loader)
         self.episode.players[loader] = None
+        if at_end is not None:
+            self._at_end[loader] = at_end
 
     # ------------------------------------------------------------------ stopping
     @property
@@ -125,6 +137,7 @@ class SharedLine:
         """
         if loader not in self.turns.views:
             return
+        self._at_end.pop(loader, None)
         player = co_player if co_player is not None else self._fifo
         players = self.episode.players
         # A player already serving other loaders keeps its state (resetting the shared FIFO
@@ -146,15 +159,17 @@ class SharedLine:
         """Start (or join) a new episode; return at ``loader``'s first request.
 
         False if the line was closed, or the episode ended before the loader's first turn.
+        ``seed`` re-seeds the line's sequence of episode seeds as this episode starts (several
+        views' seeds for one episode apply in loader order: the highest loader's holds).
         """
-        if seed is not None:
-            self._seeds = np.random.default_rng(seed)
         turns = self.turns
         if turns.stopped:
             turns.raise_if_aborted()
             return False
         if loader not in turns.views:
             raise RuntimeError(f"the view of loader {loader} was released (closed)")
+        if seed is not None:
+            self._reset_seeds[loader] = seed
         return turns.reset(loader, self._start_episode, self._advance)
 
     def step_turn(self, loader: int, action: int) -> bool:
@@ -170,6 +185,12 @@ class SharedLine:
         return self._advance(loader)
 
     def _start_episode(self) -> None:
+        if self._reset_seeds:
+            # Applied as the episode starts, as if the views had reset in loader order (the
+            # highest loader's seed last): their threads reach the barrier in any order, and a
+            # seed applied on arrival made the episode seeds depend on which thread came last.
+            self._seeds = np.random.default_rng(self._reset_seeds[max(self._reset_seeds)])
+            self._reset_seeds.clear()
         self.episode.start(int(self._seeds.integers(2**63)))
         self.rewards.reset()
 
@@ -180,6 +201,14 @@ class SharedLine:
         """
         j = self.episode.next_decision()
         if j < 0:
+            # Each view's final transition is built now, in loader order, before the waiting
+            # views wake: built by each woken thread, the shared rule advisors (hints) and the
+            # team share met the views in whatever order the threads ran, so one seed could
+            # give different final transitions, and different learning, from run to run.
+            for i in sorted(self.turns.views):
+                at_end = self._at_end.get(i)
+                if at_end is not None:
+                    at_end()
             self.turns.end()
             return False
         if j == loader:
