@@ -363,3 +363,29 @@ def test_resume_keeps_the_runs_config_and_checks_the_budget(tmp_path: Path) -> N
         f"{tmp_path} is complete ({saved.training.episodes} episodes); raise --episodes to go on"
     )
     assert resumed_config(saved, done, 9, tmp_path).training.episodes == 9
+
+
+@pytest.mark.parametrize("mode", ["threaded", "alternating"])
+def test_a_resumed_run_trains_on_fresh_episode_seeds(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, mode: str
+) -> None:
+    """The resumed episodes are not a replay of the run's first ones (SB3's load re-seeds the
+    envs with the models' seeds, which the views would pass on to their line)."""
+    from gantry_sb3.sim.episode import Episode
+
+    seeds: list[int | None] = []
+    start = Episode.start
+
+    def recorded(self: Episode, seed: int | None = None) -> None:
+        if sys._getframe(1).f_code.co_name == "_start_episode":  # a training line's episode
+            seeds.append(seed)
+        start(self, seed)
+
+    monkeypatch.setattr(Episode, "start", recorded)
+    first = train(tiny(mode, episodes=2, alternate_episodes=1), tmp_path / "run")
+    trained = list(seeds)
+    seeds.clear()
+    cfg = tiny(mode, episodes=4, alternate_episodes=1)
+    Trainer(cfg, first, resume=True).run()
+    assert len(trained) >= 2 and len(seeds) >= 2
+    assert not set(seeds) & set(trained)

@@ -34,7 +34,6 @@ from typing import Any
 import torch
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.monitor import Monitor
-from stable_baselines3.common.vec_env import DummyVecEnv
 
 from gantry_sb3.config.files import ConfigError
 from gantry_sb3.config.run import RunConfig
@@ -72,7 +71,7 @@ class TrainingInterrupted(KeyboardInterrupt):
     """Ctrl-C (or a stop request): the run was checkpointed and can be resumed."""
 
 
-def _vec(env: Any) -> DummyVecEnv:
+def _vec(env: Any) -> ViewVecEnv:
     return ViewVecEnv([lambda: Monitor(env)])
 
 
@@ -116,12 +115,15 @@ class Trainer:
         self._shared: list[SharedLine] = []
 
     # ---- building ---------------------------------------------------------------------------
-    def _model(self, i: int, env: DummyVecEnv) -> BaseAlgorithm:
+    def _model(self, i: int, env: ViewVecEnv) -> BaseAlgorithm:
         cfg = self.cfg
         if self.checkpoint is not None:
             path = self.checkpoint.model_path(i)
             try:
                 model = load_model(cfg.agent.algo, path, env=env)
+                # The load re-seeded the env with the model's seed: its first reset would then
+                # restart the line's episode seeds, replaying the run's first episodes
+                env.forget_seeds()
                 fit_to_budget(model, cfg.agent, cfg.training.episodes)
                 path = self.checkpoint.replay_path(i)
                 if path.is_file() and hasattr(model, "load_replay_buffer"):

@@ -33,6 +33,11 @@ class ViewVecEnv(DummyVecEnv):
             list(self.buf_infos),
         )
 
+    def forget_seeds(self) -> None:
+        """Drop the seeds the next reset would pass on, so the env's own seeding stands (SB3
+        re-seeds the env of a model it loads with the model's seed)."""
+        self._reset_seeds()
+
     def _obs_from_buf(self) -> VecEnvObs:
         if self.keys == [None]:
             obs: np.ndarray = self.buf_obs[None]
