@@ -10,6 +10,7 @@ thread lag after the end and check that nothing changes.
 
 from __future__ import annotations
 
+import itertools
 import time
 from typing import Any
 
@@ -27,21 +28,25 @@ LAG_SECONDS = 0.05
 
 
 def final_transitions(
-    preset: str, env: EnvConfig, lagging: int | None, episodes: int = 3
-) -> tuple[list[list[Any]], list[tuple[str, int]]]:
-    """Per view, each episode's final (observation, reward), and the (rule, loader) the line's
-    hint advisors were asked for at the episode ends, in order; the thread of view
-    ``lagging`` sleeps right after its line reports the end, before its step returns."""
+    preset: str,
+    env: EnvConfig,
+    lagging: int | None,
+    episodes: int = 3,
+    cut_after: int | None = None,
+) -> tuple[list[list[Any]], list[tuple[float, str, int]]]:
+    """Per view, each episode's final (observation, reward), and every (time, rule, loader) the
+    line's hint advisors were asked for, in order; the thread of view ``lagging`` sleeps right
+    after its line reports the end, before its step returns. With ``cut_after``, view 0 resets
+    after that many steps of each episode, which ends the episode for the others."""
     line = LineConfig(**load_preset(preset)["line"])
     shared = SharedLine(line, env, seed=3)
     views = [AgentView(shared, i) for i in range(len(line.loaders))]
-    asked: list[tuple[str, int]] = []
+    asked: list[tuple[float, str, int]] = []
     for name in env.rule_hint:
         advisor = RuleAdvisor.shared(shared.line, name)
 
         def spy(at: Any, loader: int, decide: Any = advisor.decide, name: str = name) -> int:
-            if at.time >= shared.end_time:
-                asked.append((name, loader))
+            asked.append((at.time, name, loader))
             return decide(at, loader)  # type: ignore[no-any-return]
 
         advisor.decide = spy  # type: ignore[method-assign]
@@ -60,7 +65,9 @@ def final_transitions(
         out = []
         for _ in range(episodes):
             view.reset()
-            while True:
+            for k in itertools.count():
+                if view.loader == 0 and k == cut_after:
+                    break  # its next reset cuts the episode short
                 choices = np.flatnonzero(view.action_masks())
                 obs, reward, _, truncated, _ = view.step(int(rng.choice(choices)))
                 if truncated:
@@ -88,6 +95,15 @@ def test_final_transitions_do_not_depend_on_which_thread_runs_first(
     reference = final_transitions(preset, env, lagging=None)
     for lagging in range(len(reference[0])):
         assert final_transitions(preset, env, lagging) == reference, f"view {lagging} lagging"
+
+
+def test_an_episode_cut_short_by_a_reset_ends_alike_whichever_thread_runs_first() -> None:
+    env = EnvConfig(episode_minutes=7, rule_hint=["fifo", "heuristic"])
+    reference = final_transitions("three-loaders-4x2", env, None, cut_after=40)
+    assert reference[0][0] == [] and len(reference[0][1]) == 3  # view 0 cut each episode
+    for lagging in (1, 2):
+        got = final_transitions("three-loaders-4x2", env, lagging, cut_after=40)
+        assert got == reference, f"view {lagging} lagging"
 
 
 def first_episodes(first: int) -> list[list[tuple[float, float]]]:

@@ -170,6 +170,8 @@ class SharedLine:
             raise RuntimeError(f"the view of loader {loader} was released (closed)")
         if seed is not None:
             self._reset_seeds[loader] = seed
+        if not turns.over and turns.multi:  # a reset amid the episode ends it for every view
+            self._build_final_transitions(but=loader)
         return turns.reset(loader, self._start_episode, self._advance)
 
     def step_turn(self, loader: int, action: int) -> bool:
@@ -183,6 +185,16 @@ class SharedLine:
         turns.stepping(loader)
         self.line.apply(loader, action)
         return self._advance(loader)
+
+    def _build_final_transitions(self, but: int = -1) -> None:
+        """Have every view (but ``but``'s) build its final transition now, in loader order,
+        before the waiting views wake. Built by each woken thread, the shared rule advisors
+        (hints) and the team share met the views in whatever order the threads ran, so one seed
+        could give different final transitions, and different learning, from run to run."""
+        for i in sorted(self.turns.views):
+            at_end = self._at_end.get(i)
+            if at_end is not None and i != but:
+                at_end()
 
     def _start_episode(self) -> None:
         if self._reset_seeds:
@@ -201,14 +213,7 @@ class SharedLine:
         """
         j = self.episode.next_decision()
         if j < 0:
-            # Each view's final transition is built now, in loader order, before the waiting
-            # views wake: built by each woken thread, the shared rule advisors (hints) and the
-            # team share met the views in whatever order the threads ran, so one seed could
-            # give different final transitions, and different learning, from run to run.
-            for i in sorted(self.turns.views):
-                at_end = self._at_end.get(i)
-                if at_end is not None:
-                    at_end()
+            self._build_final_transitions()
             self.turns.end()
             return False
         if j == loader:
