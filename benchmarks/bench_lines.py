@@ -250,6 +250,9 @@ def _guard_choice(c: dict[str, Any]) -> str:
     if c["quantile"] is None:
         unconfirmed = [k for k in c.get("confirmed", {}) if k != "rule"]
         return f"rule ({unconfirmed[0]} unconfirmed)" if unconfirmed else "rule"
+    levels = c.get("quantiles") or [c["quantile"]]
+    if len(set(levels)) > 1:  # per loader
+        return "/".join("rule" if q is None else f"q{q:g}" for q in levels)
     return f"q{c['quantile']:g} ({100 * max(c['deviation_share']):.0f}% off the rule)"
 
 

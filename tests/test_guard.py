@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -85,7 +86,7 @@ def test_calibration_keeps_the_best_threshold_and_a_tie_goes_to_the_rule() -> No
         t = guards[0].threshold
         return {2.0: [104.0, 104.0], 2.8: [101.0, 101.0], math.inf: [99.0, 99.0]}[t]
 
-    choice = calibrate(models, [7, 9], "heuristic", validate)
+    choice = calibrate(models, [7, 9], "heuristic", validate, per_loader=False)
     assert choice.tried == {"q0": 100.0, "q0.5": 104.0, "q0.9": 101.0, "rule": 99.0}
     assert choice.quantile == 0.5 and choice.thresholds == [2.0, 10.0]
     assert [m.rule_guard.threshold for m in models] == [2.0, 10.0]
@@ -95,6 +96,72 @@ def test_calibration_keeps_the_best_threshold_and_a_tie_goes_to_the_rule() -> No
     flat = calibrate([_Model()], [0], "fifo", lambda: [50.0])  # no lead at all: every try ties
     assert flat.quantile == math.inf and flat.thresholds == [math.inf]
     assert json.loads(json.dumps(flat.as_dict()))["thresholds"] == [None]
+
+
+def _per_loader_validate(
+    models: list[_Model], scores: dict[tuple[bool, ...], list[float]]
+) -> Callable[[], list[float]]:
+    """A validation whose episodes depend on which models follow the rule (threshold inf)."""
+
+    def validate() -> list[float]:
+        guards = [m.rule_guard for m in models]
+        for g in guards:
+            if g.leads is not None:
+                g.leads.extend([1.0, 2.0])
+        return scores[tuple(math.isinf(g.threshold) for g in guards)]
+
+    return validate
+
+
+def test_per_loader_one_model_follows_the_rule_where_that_beats_every_common_level() -> None:
+    models = [_Model(), _Model()]
+    scores = {
+        (False, False): [100.0] * 4,  # both deviate: ahead of the rule
+        (True, True): [99.0] * 4,  # the rule
+        (True, False): [105.0] * 4,  # model 0 follows the rule, model 1 deviates: better
+        (False, True): [90.0] * 4,
+    }
+    choice = calibrate(models, [0, 0], "fifo", _per_loader_validate(models, scores), (0.0,))
+    # Model 1 is tried with model 0 on the rule: both on it is the rule, already played
+    assert choice.tried == {"q0": 100.0, "rule": 99.0, "rule/q0": 105.0}
+    assert choice.quantiles == [math.inf, 0.0] and choice.quantile == 0.0
+    assert choice.thresholds == [math.inf, 1.0]  # model 1 at the 0-quantile of its leads
+    assert [m.rule_guard.threshold for m in models] == [math.inf, 1.0]
+    assert json.loads(json.dumps(choice.as_dict()))["quantiles"] == [None, 0.0]
+    # Off, the common level stays
+    common = calibrate(
+        models, [0, 0], "fifo", _per_loader_validate(models, scores), (0.0,), per_loader=False
+    )
+    assert common.quantiles == [0.0, 0.0] and list(common.tried) == ["q0", "rule"]
+
+
+def test_per_loader_a_change_within_the_noise_keeps_the_common_level() -> None:
+    models = [_Model(), _Model()]
+    rule = [50.0, 60.0, 40.0, 55.0]
+    scores = {
+        (False, False): [r + 2.0 for r in rule],
+        (True, True): rule,
+        # +1.0 over the common level on average, from −3 to +5: within two standard errors
+        (True, False): [r + 2.0 + g for r, g in zip(rule, [5.0, -3.0, 4.0, -2.0], strict=True)],
+        (False, True): [r + 1.0 for r in rule],
+    }
+    choice = calibrate(models, [0, 0], "fifo", _per_loader_validate(models, scores), (0.0,))
+    assert choice.tried["rule/q0"] > choice.tried["q0"]
+    assert choice.quantiles == [0.0, 0.0]
+
+
+def test_a_per_loader_winner_must_beat_the_rule_on_held_out_episodes_too() -> None:
+    models = [_Model(), _Model()]
+    scores = {
+        (False, False): [90.0] * 4,
+        (True, True): [99.0] * 4,
+        (True, False): [105.0] * 4,
+        (False, True): [80.0] * 4,
+    }
+    validate = _per_loader_validate(models, scores)
+    choice = calibrate(models, [0, 0], "fifo", validate, (0.0,), confirm=lambda: [99.0] * 4)
+    assert choice.confirmed == {"rule/q0": 99.0, "rule": 99.0}
+    assert choice.quantiles == [math.inf, math.inf] and choice.quantile == math.inf
 
 
 def test_a_gain_within_the_episodes_noise_keeps_the_rule() -> None:
@@ -215,8 +282,10 @@ def test_training_saves_guarded_models_and_what_the_calibration_tried(
     choices = json.loads((run.root / "guard.json").read_text())
     assert set(choices) == {"final", "best"}
     for which, c in choices.items():
-        assert c["rule"] == "heuristic" and list(c["tried"]) == ["q0", "q0.5", "q0.9", "rule"]
-        chosen = "rule" if c["quantile"] is None else f"q{c['quantile']:g}"
+        assert c["rule"] == "heuristic" and list(c["tried"])[:4] == ["q0", "q0.5", "q0.9", "rule"]
+        assert len(c["tried"]) == 4 + (0 if sarl else 3 * cfg.n_agents)  # the per-loader pass
+        names = ["rule" if q is None else f"q{q:g}" for q in c["quantiles"]]
+        chosen = names[0] if len(set(names)) == 1 else "/".join(names)
         # The rule, or a threshold that beat it (by two standard errors)
         assert chosen == "rule" or c["tried"][chosen] > c["tried"]["rule"]
         models = [load_model("dqn", run.model_path(i, which)) for i in range(cfg.n_agents)]
@@ -455,3 +524,21 @@ def test_the_summary_says_what_the_held_out_episodes_gave() -> None:
     assert "follows fifo wherever it advises" in text
     assert text.endswith("validated /h: q0 70.0, rule 68.0; held out /h: q0 66.5, rule 69.0")
     assert "held out" not in guard_summary({"best": {**choice, "confirmed": {}}})
+
+
+def test_the_summary_names_each_loaders_level_when_chosen_per_loader() -> None:
+    from gantry_sb3.cli.train import guard_summary
+
+    choice = {
+        "rule": "fifo",
+        "quantile": 0.0,
+        "quantiles": [None, 0.5, 0.0],
+        "thresholds": [None, 1.5, 0.0],
+        "tried": {"q0": 7.0, "rule": 153.5, "rule/q0.5/q0": 161.0},
+        "deviation_share": [0.0, 0.12, 0.3],
+    }
+    text = guard_summary({"final": choice})
+    assert (
+        "deviates from fifo per loader (threshold, share deviating): loader 0 follows it, "
+        "loader 1 q0.5 (12.0%), loader 2 q0 (30.0%)" in text
+    )

@@ -34,8 +34,15 @@ def guard_summary(choices: dict[str, Any]) -> str:
     lines = []
     for which, c in choices.items():
         tried = ", ".join(f"{k} {v:.1f}" for k, v in c["tried"].items())
+        levels = c.get("quantiles") or [c["quantile"]]
         if c["quantile"] is None:
             chose = f"follows {c['rule']} wherever it advises"
+        elif len(set(levels)) > 1:  # chosen per loader
+            each = ", ".join(
+                f"loader {i} " + ("follows it" if q is None else f"q{q:g} ({100 * d:.1f}%)")
+                for i, (q, d) in enumerate(zip(levels, c["deviation_share"], strict=True))
+            )
+            chose = f"deviates from {c['rule']} per loader (threshold, share deviating): {each}"
         else:
             share = max(c["deviation_share"]) * 100
             chose = (

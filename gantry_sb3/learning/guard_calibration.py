@@ -5,7 +5,12 @@ calibration episodes (seeded like the validation, ``training.guard_minutes`` lon
 leads where it deviates from the rule, and tries thresholds at quantiles of those leads and inf (the
 rule). A threshold that deviates must beat the rule by more than two standard errors of the
 paired episode differences; among those the best mean throughput wins, a tie going to the
-threshold nearer the rule. The winner must then beat the rule again on as many held-out
+threshold nearer the rule. With several models it then goes over the loaders once, trying each
+other level for one loader with the others' kept, and takes a change that beats both the
+current choice and the rule by those two standard errors: the independent learners' models
+often fit each other only in part, and one loader may gain where another should follow the rule
+(products-three-loaders: every loader deviating loses half the line, one following FIFO while
+the others deviate beats FIFO). The winner must then beat the rule again on as many held-out
 episodes, since the pick among several candidates favours the one the calibration episodes
 flattered.
 :func:`guard_run` does so for a run's saved best and final models.
@@ -68,18 +73,22 @@ class GuardChoice:
     """What :func:`calibrate` tried and chose."""
 
     rule: str
-    quantile: float  # of the unguarded leads; inf: the rule wherever it advises
+    # Of the unguarded leads; inf: the rule wherever it advises. The chosen level if every model
+    # has it, else the lowest of the models' (the most deviating)
+    quantile: float
     thresholds: list[float]  # per model
-    tried: dict[str, float]  # candidate ("q0", "q0.5", ..., "rule") -> validated throughput
+    tried: dict[str, float]  # candidate ("q0", ..., "rule"; per model "rule/q0.5") -> throughput
     deviation_share: list[float]  # per model, of the advised decisions in the chosen play
     # The calibration's winner and the rule on the confirmation episodes (mean throughput);
     # empty where the rule won the calibration or nothing was held out
     confirmed: dict[str, float] = field(default_factory=dict)
+    quantiles: list[float] = field(default_factory=list)  # per model (inf: the rule)
 
     def as_dict(self) -> dict[str, Any]:
         return {
             "rule": self.rule,
             "quantile": None if math.isinf(self.quantile) else self.quantile,
+            "quantiles": [None if math.isinf(q) else q for q in self.quantiles],
             "thresholds": [None if math.isinf(t) else t for t in self.thresholds],
             "tried": self.tried,
             "deviation_share": self.deviation_share,
@@ -94,6 +103,7 @@ def calibrate(
     validate: Callable[[], Sequence[float]],
     quantiles: Sequence[float] = GUARD_QUANTILES,
     confirm: Callable[[], Sequence[float]] | None = None,
+    per_loader: bool = True,
 ) -> GuardChoice:
     """Set each model's ``rule_guard`` to the threshold that validates best.
 
@@ -107,6 +117,8 @@ def calibrate(
     :param validate: plays the models (greedy) on the calibration episodes (the same ones at
         every call); the throughput of each episode
     :param confirm: like ``validate``, on other episodes held out from the choice
+    :param per_loader: after the common level, one pass over the models changing one model's
+        level at a time (see the module docstring); False: one level for all
     """
     guards = [RuleGuard(offset, 0.0, leads=[]) for offset in offsets]
     for model, guard in zip(models, guards, strict=True):
@@ -133,6 +145,33 @@ def calibrate(
         play(f"q{q:g}", q, [float(np.quantile(x, q)) if x.size else 0.0 for x in leads])
     play("rule", math.inf, [math.inf] * len(guards))
     name = _choose(played)
+    # Each model's level: a quantile of its own leads, or inf
+    levels_of = {name: [levels[name][0]] * len(guards)}
+    if per_loader and len(guards) > 1:
+        tiers = [*sorted(set(quantiles) | {0.0}), math.inf]
+
+        def threshold(i: int, q: float) -> float:
+            if math.isinf(q):
+                return math.inf
+            return float(np.quantile(leads[i], q)) if leads[i].size else 0.0
+
+        current = list(levels_of[name])
+        for i in range(len(guards)):
+            for q in tiers:
+                if q == current[i]:
+                    continue
+                trial = [*current[:i], q, *current[i + 1 :]]
+                key = _label(trial)
+                if key not in played:
+                    play(key, min(trial), [threshold(k, x) for k, x in enumerate(trial)])
+                levels_of[key] = trial
+                scores = played[key]
+                if (
+                    key != name
+                    and _beats(scores, played[name], STANDARD_ERRORS)
+                    and _beats(scores, played["rule"], STANDARD_ERRORS)
+                ):
+                    name, current = key, trial
     confirmed: dict[str, float] = {}
     if name != "rule" and confirm is not None:
         set_thresholds(levels[name][1])
@@ -145,7 +184,15 @@ def calibrate(
     quantile, thresholds = levels[name]
     set_thresholds(thresholds)
     tried = {k: float(v.mean()) for k, v in played.items()}
-    return GuardChoice(rule, quantile, thresholds, tried, shares[name], confirmed)
+    per_model = levels_of.get(name, [quantile] * len(guards))
+    return GuardChoice(rule, quantile, thresholds, tried, shares[name], confirmed, per_model)
+
+
+def _label(per_model: Sequence[float]) -> str:
+    """A candidate's name in ``tried``: the common one (``q0.5``, ``rule``) where every model
+    has the level, else the models' levels joined by ``/``."""
+    names = ["rule" if math.isinf(q) else f"q{q:g}" for q in per_model]
+    return names[0] if len(set(names)) == 1 else "/".join(names)
 
 
 def _beats(scores: np.ndarray, rule: np.ndarray, standard_errors: float) -> bool:
