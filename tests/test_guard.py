@@ -240,12 +240,14 @@ def test_config_needs_the_guide_rules_advice() -> None:
 # -- guarded models ---------------------------------------------------------------------------
 
 
-def _guarded_run(tmp_path: Path, sarl: bool = False) -> tuple[Any, Any]:
+def _guarded_run(
+    tmp_path: Path, sarl: bool = False, preset: str = "exp2-restricted"
+) -> tuple[Any, Any]:
     from gantry_sb3.learning.rundir import RunDirectory
     from gantry_sb3.learning.trainer import Trainer
 
     cfg = load_run_config(
-        "exp2-restricted",
+        preset,
         overrides={
             "env": {"episode_minutes": 5.0, "rule_hint": ["fifo", "heuristic"]},
             "agent": {
@@ -268,6 +270,16 @@ def _guarded_run(tmp_path: Path, sarl: bool = False) -> tuple[Any, Any]:
     run.create()
     Trainer(cfg, run).run()
     return cfg, run
+
+
+def test_on_a_line_whose_episodes_differ_by_seed_the_guard_keeps_one_level_for_all(
+    tmp_path: Path,
+) -> None:
+    cfg, run = _guarded_run(tmp_path, preset="exp5-failures-restricted")
+    assert cfg.line.seeded and cfg.n_agents == 2
+    for c in json.loads((run.root / "guard.json").read_text()).values():
+        assert list(c["tried"]) == ["q0", "q0.5", "q0.9", "rule"]  # no per-loader candidate
+        assert len(set(c["quantiles"])) == 1
 
 
 @pytest.mark.parametrize("sarl", [False, True])

@@ -5,14 +5,19 @@ calibration episodes (seeded like the validation, ``training.guard_minutes`` lon
 leads where it deviates from the rule, and tries thresholds at quantiles of those leads and inf (the
 rule). A threshold that deviates must beat the rule by more than two standard errors of the
 paired episode differences; among those the best mean throughput wins, a tie going to the
-threshold nearer the rule. With several models it then goes over the loaders once, trying each
-other level for one loader with the others' kept, and takes a change that beats both the
-current choice and the rule by those two standard errors: the independent learners' models
-often fit each other only in part, and one loader may gain where another should follow the rule
-(products-three-loaders: every loader deviating loses half the line, one following FIFO while
-the others deviate beats FIFO). The winner must then beat the rule again on as many held-out
+threshold nearer the rule. The winner must then beat the rule again on as many held-out
 episodes, since the pick among several candidates favours the one the calibration episodes
 flattered.
+
+On a line that draws nothing from its seed (every episode is the one the calibration plays)
+and with several models, it then goes over the loaders once, trying each other level for one
+loader with the others' kept, and takes a change that beats both the current choice and the
+rule. The independent learners' models often fit each other only in part, so one loader may
+gain where another should follow the rule (products-three-loaders: every loader deviating loses
+half the line, one following FIFO while the others deviate beats FIFO). On a line whose episodes
+differ by seed the pass's many candidates picked a calibration-episode flatterer that two
+standard errors and the held-out check let through: +0.3/h on 24 episodes, 0/h on some of 50
+(docs/results-lines.md, twentieth), so there the common level stays.
 :func:`guard_run` does so for a run's saved best and final models.
 """
 
@@ -118,7 +123,8 @@ def calibrate(
         every call); the throughput of each episode
     :param confirm: like ``validate``, on other episodes held out from the choice
     :param per_loader: after the common level, one pass over the models changing one model's
-        level at a time (see the module docstring); False: one level for all
+        level at a time (see the module docstring; :func:`guard_run` makes it on unseeded lines
+        only); False: one level for all
     """
     guards = [RuleGuard(offset, 0.0, leads=[]) for offset in offsets]
     for model, guard in zip(models, guards, strict=True):
@@ -340,7 +346,9 @@ def guard_run(cfg: Any, run_dir: Any, rule: str, seed: int) -> dict[str, GuardCh
             confirm = (
                 functools.partial(validate, models, seed + episodes) if cfg.line.seeded else None
             )
-            choices[which] = calibrate(models, offsets, rule, validate, confirm=confirm)
+            choices[which] = calibrate(
+                models, offsets, rule, validate, confirm=confirm, per_loader=not cfg.line.seeded
+            )
         save_models_atomic(saves)
     text = json.dumps({k: c.as_dict() for k, c in choices.items()}, indent=2) + "\n"
     atomic_write_text(run_dir.root / "guard.json", text)
