@@ -131,46 +131,45 @@ def calibrate(
         model.rule_guard = guard
     played: dict[str, np.ndarray] = {}
     shares: dict[str, list[float]] = {}
-    levels: dict[str, tuple[float, list[float]]] = {}
+    # candidate -> (each model's level: a quantile of its own leads, or inf; its thresholds)
+    levels: dict[str, tuple[list[float], list[float]]] = {}
 
     def set_thresholds(thresholds: list[float]) -> None:
         for guard, t in zip(guards, thresholds, strict=True):
             guard.threshold, guard.advised, guard.deviations = t, 0, 0
 
-    def play(name: str, quantile: float, thresholds: list[float]) -> None:
+    def play(name: str, per_model: list[float], thresholds: list[float]) -> None:
         set_thresholds(thresholds)
         played[name] = np.asarray(validate(), dtype=float)
         shares[name] = [g.deviations / g.advised if g.advised else 0.0 for g in guards]
-        levels[name] = (quantile, thresholds)
+        levels[name] = (per_model, thresholds)
 
-    play("q0", 0.0, [0.0] * len(guards))  # the learned policy; records the leads
+    n = len(guards)
+    play("q0", [0.0] * n, [0.0] * n)  # the learned policy; records the leads
     leads = [np.asarray(g.leads) for g in guards]
     for guard in guards:
         guard.leads = None
+
+    def threshold(i: int, q: float) -> float:
+        if math.isinf(q):
+            return math.inf
+        return float(np.quantile(leads[i], q)) if leads[i].size else 0.0
+
     for q in sorted(set(quantiles) - {0.0}):
-        play(f"q{q:g}", q, [float(np.quantile(x, q)) if x.size else 0.0 for x in leads])
-    play("rule", math.inf, [math.inf] * len(guards))
+        play(f"q{q:g}", [q] * n, [threshold(i, q) for i in range(n)])
+    play("rule", [math.inf] * n, [math.inf] * n)
     name = _choose(played)
-    # Each model's level: a quantile of its own leads, or inf
-    levels_of = {name: [levels[name][0]] * len(guards)}
-    if per_loader and len(guards) > 1:
+    if per_loader and n > 1:
         tiers = [*sorted(set(quantiles) | {0.0}), math.inf]
-
-        def threshold(i: int, q: float) -> float:
-            if math.isinf(q):
-                return math.inf
-            return float(np.quantile(leads[i], q)) if leads[i].size else 0.0
-
-        current = list(levels_of[name])
-        for i in range(len(guards)):
+        current = list(levels[name][0])
+        for i in range(n):
             for q in tiers:
                 if q == current[i]:
                     continue
                 trial = [*current[:i], q, *current[i + 1 :]]
                 key = _label(trial)
                 if key not in played:
-                    play(key, min(trial), [threshold(k, x) for k, x in enumerate(trial)])
-                levels_of[key] = trial
+                    play(key, trial, [threshold(k, x) for k, x in enumerate(trial)])
                 scores = played[key]
                 if (
                     key != name
@@ -187,11 +186,12 @@ def calibrate(
         confirmed = {name: float(winner.mean()), "rule": float(held_out.mean())}
         if not _beats(winner, held_out, CONFIRM_STANDARD_ERRORS):
             name = "rule"
-    quantile, thresholds = levels[name]
+    per_model, thresholds = levels[name]
     set_thresholds(thresholds)
     tried = {k: float(v.mean()) for k, v in played.items()}
-    per_model = levels_of.get(name, [quantile] * len(guards))
-    return GuardChoice(rule, quantile, thresholds, tried, shares[name], confirmed, per_model)
+    return GuardChoice(
+        rule, min(per_model), thresholds, tried, shares[name], confirmed, list(per_model)
+    )
 
 
 def _label(per_model: Sequence[float]) -> str:
