@@ -125,8 +125,9 @@ def test_per_loader_one_model_follows_the_rule_where_that_beats_every_common_lev
     # Model 1 is tried with model 0 on the rule: both on it is the rule, already played
     assert choice.tried == {"q0": 100.0, "rule": 99.0, "rule/q0": 105.0}
     assert choice.quantiles == [math.inf, 0.0] and choice.quantile == 0.0
-    assert choice.thresholds == [math.inf, 1.0]  # model 1 at the 0-quantile of its leads
-    assert [m.rule_guard.threshold for m in models] == [math.inf, 1.0]
+    # Model 1 on the learned policy (threshold 0, as in the common q0), not at its smallest lead
+    assert choice.thresholds == [math.inf, 0.0]
+    assert [m.rule_guard.threshold for m in models] == [math.inf, 0.0]
     assert json.loads(json.dumps(choice.as_dict()))["quantiles"] == [None, 0.0]
     # Off, the common level stays
     common = calibrate(

@@ -151,9 +151,14 @@ def calibrate(
         guard.leads = None
 
     def threshold(i: int, q: float) -> float:
+        """Model ``i``'s threshold at level ``q``. Level 0 is the learned policy (threshold 0)
+        in a per-loader mix as in the common ``q0``, not its smallest recorded lead, so that
+        one label means one policy wherever it is played."""
         if math.isinf(q):
             return math.inf
-        return float(np.quantile(leads[i], q)) if leads[i].size else 0.0
+        if q == 0.0 or not leads[i].size:
+            return 0.0
+        return float(np.quantile(leads[i], q))
 
     for q in sorted(set(quantiles) - {0.0}):
         play(f"q{q:g}", [q] * n, [threshold(i, q) for i in range(n)])
