@@ -66,6 +66,13 @@ def test_explicit_fields_win_over_the_guided_defaults(tmp_path: Path) -> None:
     assert cfg.env.rule_hint == ("heuristic",)
 
 
+def test_the_guided_defaults_cannot_be_edited_in_place() -> None:
+    # A caller's edit would change every later config's defaults
+    with pytest.raises(TypeError):
+        GUIDED_AGENT["rule_share"] = 0.0  # type: ignore[index]
+    assert AgentConfig().rule_share == 0.5
+
+
 def test_no_guide_rule_or_the_study_defaults_give_the_studys_dqn(tmp_path: Path) -> None:
     study = study_values()
     for agent in ({"guide_rule": "none"}, {"defaults": "study"}):

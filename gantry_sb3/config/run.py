@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from pathlib import Path
+from types import MappingProxyType
 from typing import Any, Literal
 
 import yaml
@@ -33,17 +35,25 @@ SavedModel = Literal["best", "final"]
 # The learner issue 12's 3-seed measurements chose (docs/results-lines.md): the study's DQN
 # started from the better rule and then let go, with the rule guard after training. The agent
 # fields a config leaves unset take these values unless ``agent.defaults`` is ``study``.
-GUIDED_AGENT: dict[str, Any] = {
-    "guide_rule": "auto",
-    "pretrain_steps": 2000,
-    "margin_loss_weight": 1.0,
-    "margin_loss_final": 0.0,
-    "margin_anneal_episodes": 300,
-    "rule_share": 0.5,
-    "rule_guard": True,
-}
+# Read-only: a caller that edited it would change every later config's defaults.
+GUIDED_AGENT: Mapping[str, Any] = MappingProxyType(
+    {
+        "guide_rule": "auto",
+        "pretrain_steps": 2000,
+        "margin_loss_weight": 1.0,
+        "margin_loss_final": 0.0,
+        "margin_anneal_episodes": 300,
+        "rule_share": 0.5,
+        "rule_guard": True,
+    }
+)
 # ... and the observation it was measured with (env.rule_hint), unless the config sets its own.
 GUIDED_RULE_HINT = ("fifo", "heuristic")
+
+
+def _guided(defaults: str, guide_rule: str) -> bool:
+    """Whether an agent with these fields takes GUIDED_AGENT's values (and the rule hints)."""
+    return defaults == "guided" and guide_rule != "none"
 
 
 class _Strict(BaseModel):
@@ -227,14 +237,14 @@ class AgentConfig(_Strict):
                 "set defaults: study"
             )
         data = {**data, "defaults": chosen}
-        if chosen == "guided" and data.get("guide_rule", GUIDED_AGENT["guide_rule"]) != "none":
+        if _guided(chosen, data.get("guide_rule", GUIDED_AGENT["guide_rule"])):
             data = {**GUIDED_AGENT, **data}
         return data
 
     @property
     def guided(self) -> bool:
         """Whether the guided defaults apply: ``defaults: guided`` and a guide rule."""
-        return self.defaults == "guided" and self.guide_rule != "none"
+        return _guided(self.defaults, self.guide_rule)
 
     @model_validator(mode="after")
     def _check_learning_rate_final(self) -> AgentConfig:
