@@ -136,3 +136,15 @@ def test_models_of_another_env_section_are_refused_with_the_reason(tmp_path: Pat
     with pytest.raises(ConfigError, match=r"agent 0: .*env\.rule_hint.*config\.yaml") as err:
         check_spaces(models, study.line, study.env, sarl=False)
     assert "\n" not in str(err.value)
+
+
+def test_a_bad_agent_field_given_to_run_config_is_reported_at_its_place() -> None:
+    from pydantic import ValidationError
+
+    from gantry_sb3.config.run import RunConfig
+
+    data = load_run_config("exp2-restricted").model_dump()
+    data["agent"]["learning_rate"] = -1.0
+    with pytest.raises(ValidationError) as err:
+        RunConfig(**data)
+    assert [e["loc"] for e in err.value.errors()] == [("agent", "learning_rate")]

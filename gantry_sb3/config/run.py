@@ -353,7 +353,11 @@ class RunConfig(_Strict):
         if not isinstance(data, dict):
             return data
         agent = data.get("agent", {})
-        agent = agent if isinstance(agent, AgentConfig) else AgentConfig(**(agent or {}))
+        if not isinstance(agent, AgentConfig):
+            try:
+                agent = AgentConfig(**(agent or {}))
+            except (TypeError, ValidationError):
+                return data  # the field's own validation reports it, at agent.<field>
         if not agent.guided:
             return data
         env = data.get("env", {})
