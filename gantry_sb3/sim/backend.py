@@ -245,6 +245,22 @@ class LineLayout:
         return leg
 
 
+class LayoutParts:
+    """A backend's own copies of the layout parts :class:`LineBackend` lists, read on every
+    decision (an attribute of the backend is faster to reach than one of its layout)."""
+
+    def _take_layout(self, layout: LineLayout) -> None:
+        self.layout = layout
+        self.station_names: list[str] = layout.station_names
+        self.n_stations: int = layout.n_stations
+        self.station_step: list[int] = layout.station_step
+        self.n_steps: int = layout.n_steps
+        self.step_stations: list[list[int]] = layout.step_stations
+        self.areas: list[tuple[int, int]] = layout.areas
+        self.n_loaders: int = layout.n_loaders
+        self.actions: ActionSpace = layout.actions
+
+
 class LineBackend(Protocol):
     """A line simulator serving one episode at a time (see the module docstring).
 

@@ -57,9 +57,9 @@ from typing import Any
 from gantry_sb3.config.line import LineConfig
 from gantry_sb3.sim.backend import (
     FIRST_REQUEST,
-    ActionSpace,
     Completion,
     Kind,
+    LayoutParts,
     LineLayout,
     LineStats,
     MachineState,
@@ -638,7 +638,7 @@ class _Opening:
     loaders: list[int] = field(default_factory=list)
 
 
-class ExternalLine:
+class ExternalLine(LayoutParts):
     """The :class:`~gantry_sb3.sim.backend.LineBackend` fed by ``link`` (module docstring).
 
     ``episodes`` caps the twin's episodes this line runs before it parks (None: the link's
@@ -648,15 +648,7 @@ class ExternalLine:
     def __init__(self, link: ExternalLink, episodes: int | None = None) -> None:
         self.link = link
         self.config = link.config
-        self.layout = layout = link.layout
-        self.station_names: list[str] = layout.station_names
-        self.n_stations = layout.n_stations
-        self.station_step: list[int] = layout.station_step
-        self.n_steps: int = layout.n_steps
-        self.step_stations: list[list[int]] = layout.step_stations
-        self.areas: list[tuple[int, int]] = layout.areas
-        self.n_loaders = layout.n_loaders
-        self.actions: ActionSpace = layout.actions
+        self._take_layout(layout := link.layout)
         self._names = action_names(layout)
         self.episodes_left = episodes
         self._seeds: deque[int | None] = deque()  # drawn by resets whose episode no twin ran

@@ -62,10 +62,10 @@ import numpy as np
 from gantry_sb3.config.line import LineConfig
 from gantry_sb3.sim.backend import (
     FIRST_REQUEST,
-    ActionSpace,
     Completion,
     Controller,
     Kind,
+    LayoutParts,
     LineLayout,
     LineStats,
     MachineState,
@@ -179,7 +179,7 @@ class _Loader:
 _Event = tuple[float, int, Callable[["Line", int, int], None], int, int]
 
 
-class Line:
+class Line(LayoutParts):
     """The built-in event loop behind :class:`~gantry_sb3.sim.backend.LineBackend`.
 
     See the module docstring for the rules. The read API (``time``, ``finished``, ``machine``,
@@ -189,15 +189,7 @@ class Line:
 
     def __init__(self, config: LineConfig | None = None, seed: int | None = None) -> None:
         self.config = config if config is not None else LineConfig()
-        self.layout = layout = LineLayout(self.config)
-        self.station_names: list[str] = layout.station_names
-        self.n_stations = layout.n_stations
-        self.station_step: list[int] = layout.station_step
-        self.n_steps: int = layout.n_steps
-        self.step_stations: list[list[int]] = layout.step_stations
-        self.areas: list[tuple[int, int]] = layout.areas
-        self.n_loaders = layout.n_loaders
-        self.actions: ActionSpace = layout.actions
+        self._take_layout(layout := LineLayout(self.config))
         self._position = layout.position  # the layout's own list, read by the motion code
         self._travel = layout.travel
         self._leg = layout.leg
