@@ -20,10 +20,10 @@ final transition, in loader order, then marks the episode over and wakes the oth
 pending ``step`` returns ``truncated=True``. (Built in one order, the final transitions do not
 depend on which woken thread runs first: the rule hints and the team share read shared state.)
 A request that falls exactly on the end time is not served: the episode ends on it, and that
-view's final transition keeps the reward of the action completed there. Reset is a barrier: the line is reset when every
-view has asked for it, then runs to the first request of a view loader (requests at t=0 are
-served left to right), and each view's ``reset`` returns at its own turn. Seeds passed to the
-views' resets apply as the episode starts, in loader order.
+view's final transition keeps the reward of the action completed there. Reset is a barrier:
+the line is reset when every view has asked for it, then runs to the first request of a view
+loader (requests at t=0 are served left to right), and each view's ``reset`` returns at its own
+turn. Seeds passed to the views' resets apply as the episode starts, in loader order.
 
 Stopping: :meth:`SharedLine.close` makes every waiting and later ``reset``/``step`` return
 promptly (``truncated=True``); :meth:`SharedLine.abort` makes them raise
