@@ -31,6 +31,7 @@ from gantry_sb3.learning.dqn import (
     MaskedDQNPolicy,
     MaskedReplayBuffer,
     MaskedReplayBufferSamples,
+    action_gap,
 )
 from gantry_sb3.learning.fast_policy import NumpyQNetwork
 
@@ -696,6 +697,17 @@ def test_logs_loss_exploration_rate_and_q_max(tmp_path: Path) -> None:
         rows = list(csv.DictReader(f))
     assert {"train/loss", "rollout/exploration_rate", "train/q_max_mean"} <= set(rows[-1])
     assert rows[-1]["train/q_max_mean"] != ""
+    assert float(rows[-1]["train/action_gap"]) >= 0.0
+
+
+def test_action_gap_is_best_allowed_minus_second_over_rows_with_a_choice() -> None:
+    q = th.tensor([[5.0, 9.0, 7.0, 1.0], [3.0, 2.0, 8.0, 0.0], [4.0, 6.0, 6.0, 2.0]])
+    allowed = th.tensor(
+        [[True, False, True, True], [False, False, True, False], [True, True, True, False]]
+    )
+    # Row 0: 9 is restricted, so 7 - 5; row 1 has one allowed action (no choice); row 2: a tie
+    assert action_gap(q, allowed) == pytest.approx((2.0 + 0.0) / 2)
+    assert np.isnan(action_gap(q[1:2], allowed[1:2]))
 
 
 def test_sb3_contrib_maskable_evaluation(tmp_path: Path) -> None:

@@ -405,6 +405,21 @@ def _default_policy_kwargs(policy_kwargs: dict[str, Any] | None) -> dict[str, An
     return kwargs
 
 
+def action_gap(q_values: th.Tensor, allowed: th.Tensor) -> float:
+    """Mean over the rows with two allowed actions or more of the best allowed Q minus the
+    second best: how far greedy's choice is from its runner-up. Where it is within the
+    network's own error, greedy choices follow noise (the collapsed finals of the 3- and 4-loader
+    lines, docs/results-lines.md, twenty-second). NaN when no row has two allowed actions.
+    """
+    if q_values.shape[1] < 2:
+        return float("nan")
+    # In numpy from the top two on: half the cost of torch's boolean indexing (~25 µs)
+    top2 = q_values.masked_fill(~allowed, -th.inf).topk(2, dim=1).values.cpu().numpy()
+    gaps = top2[:, 0] - top2[:, 1]
+    gaps = gaps[gaps < np.inf]  # inf: one allowed action, no choice
+    return float(gaps.mean()) if gaps.size else float("nan")
+
+
 def _mean(values: list[float]) -> float:
     # np.mean costs ~4 µs; one gradient step per call is the common case
     return values[0] if len(values) == 1 else float(np.mean(values))
@@ -1223,7 +1238,7 @@ class MaskedDQN(DQN):
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
 
-        losses, q_max, margin_losses = [], [], []
+        losses, q_max, gaps, margin_losses = [], [], [], []
         margin_weight = self.rule_guidance.margin_weight(self._training_episodes)
         for _ in range(gradient_steps):
             replay_data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
@@ -1251,6 +1266,7 @@ class MaskedDQN(DQN):
                 margin_losses.append(margin_loss.item())
                 loss = loss + margin_weight * margin_loss
             q_max.append(q_values.detach().amax(dim=1).mean().item())
+            gaps.append(action_gap(q_values.detach(), replay_data.penalties == 0))
 
             # What optimizer.zero_grad() does (set_to_none), without its profiler scope (~25 µs)
             for param in self._policy_parameters:
@@ -1268,6 +1284,9 @@ class MaskedDQN(DQN):
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         self.logger.record("train/loss", _mean(losses))
         self.logger.record("train/q_max_mean", _mean(q_max))
+        gaps = [g for g in gaps if g == g]  # NaN: a batch without a choice
+        if gaps:
+            self.logger.record("train/action_gap", _mean(gaps))
         if margin_losses:
             self.logger.record("train/margin_loss", _mean(margin_losses))
             self.logger.record("train/margin_weight", margin_weight)
