@@ -90,6 +90,24 @@ def test_alternating_co_players_play_the_guide_rule_until_their_warm_up(tmp_path
         assert player.learning() == (player.player.model.num_timesteps > 100)
 
 
+def test_alternating_validations_wait_for_every_models_first_turn(tmp_path: Path) -> None:
+    """Before loader 2's first turn its model is untrained: validating it would read 0/h."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    cfg = tiny(
+        "alternating", episodes=6, alternate_episodes=2, best_by="validation", validate_every=1,
+        validation_episodes=1, validation_minutes=2.0,
+    )  # fmt: skip
+    run = train(cfg, tmp_path / "run")
+    events = EventAccumulator(str(run.tensorboard / "line"))
+    events.Reload()
+    validated = [s.step for s in events.Scalars("line/validated_throughput_per_hour")]
+    # Episodes 1-2 are agent 1's turn, 3-4 agent 2's (its warm-up of 100 steps ends in it)
+    assert validated and validated[-1] == 6
+    assert min(validated) >= 3
+    assert run.model_path(1, "best").is_file()
+
+
 @pytest.mark.parametrize("mode", ["threaded", "alternating"])
 def test_run_directory_is_complete(tmp_path: Path, mode: str) -> None:
     run = train(tiny(mode), tmp_path / "run")

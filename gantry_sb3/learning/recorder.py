@@ -58,6 +58,7 @@ class EpisodeRecorder:
         on_episode: Callable[[int, dict[str, Any]], None] | None = None,
         validate: Callable[[], float] | None = None,
         validate_every: int = 50,
+        validate_when: Callable[[], bool] = lambda: True,
         tensorboard: bool = True,
     ) -> None:
         self.run = run
@@ -74,6 +75,9 @@ class EpisodeRecorder:
         # With a validator, best.zip is the best validated model, not the best moving average.
         self.validate = validate
         self.validate_every = validate_every
+        # Whether the models are worth validating yet (alternating mode: each has had its first
+        # turn); the last episode's validation runs regardless, so best.zip always exists.
+        self.validate_when = validate_when
         self.last_validation: tuple[int, float] | None = None  # (episode, throughput per hour)
         best = best_state or {}
         # None: not reached yet (a checkpoint before the first moving average)
@@ -174,7 +178,7 @@ class EpisodeRecorder:
         self.recent.append((st.throughput_per_hour, actions_total))
         if self.validate is None:
             self._maybe_save_best(e)
-        elif e % self.validate_every == 0 or self.done:
+        elif self.done or (e % self.validate_every == 0 and self.validate_when()):
             self._validate(e)
         if e % self.checkpoint_every == 0 and not self.done:
             self.checkpoint()

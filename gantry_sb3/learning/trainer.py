@@ -207,7 +207,12 @@ class Trainer:
             elif int(self.state.get("best_episode", -1)) < 0 and self.state.get("interrupted"):
                 best.unlink(missing_ok=True)
 
-    def _recorder(self, models: list[BaseAlgorithm], n_loaders: int) -> EpisodeRecorder:
+    def _recorder(
+        self,
+        models: list[BaseAlgorithm],
+        n_loaders: int,
+        validate_when: Callable[[], bool] = lambda: True,
+    ) -> EpisodeRecorder:
         """The recorder, once the models are built: writes config.yaml, and a new run's
         checkpoint at episode 0."""
         # Also on resume: the budget may have been raised (--episodes), and config.yaml says so.
@@ -229,6 +234,7 @@ class Trainer:
             on_episode=self.on_episode,
             validate=self._validator(models),
             validate_every=t.validate_every,
+            validate_when=validate_when,
         )
         if self.checkpoint is None:
             try:
@@ -447,7 +453,9 @@ class Trainer:
                     if rule is not None:  # until j's first turn, its loader plays the rule
                         player = RuleUntilLearning(player, rule, _learning(models[j]))
                     line.set_co_player(j, player)
-        recorder = self._recorder(models, n)
+        # A validation before some model's first turn would judge its untrained network (0/h)
+        learning = [_learning(m) for m in models]
+        recorder = self._recorder(models, n, validate_when=lambda: all(f() for f in learning))
         callbacks = [self._callback(i, recorder, views[i].action_names) for i in range(n)]
         turn = int(self.state.get("turn", 0))
         error = None
