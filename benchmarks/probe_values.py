@@ -7,8 +7,9 @@ Per run directory (written by ``gantry-sb3 train``):
   at every decision with two allowed actions or more, the best allowed Q minus the second
   (median), that gap over |Q| (median), and the share of decisions within 1% of |Q|: choices
   that close follow the network's noise rather than the line.
-* ``drift``: the mean over the agents that trained of ``train/q_max_mean`` and ``rollout/ep_rew_mean`` (TensorBoard) at a
-  quarter of the run and at its end. Values that rise while the returns fall are overestimated.
+* ``drift``: the mean, over the agents that trained, of ``train/q_max_mean`` and
+  ``rollout/ep_rew_mean`` (TensorBoard) at a quarter of the run and at its end. Values that
+  rise while the returns fall are overestimated.
 
     python benchmarks/probe_values.py runs/my_run [runs/other ...] [--seed 10000] [--hours 2]
 """
@@ -67,6 +68,8 @@ def gaps(run: Path, which: str, seed: int, hours: float) -> dict[str, float]:
     line = make_line(cfg.line, seed)
     line.reset(seed)
     stats = run_episode(line, PerLoader(players), until=hours * 3600.0)
+    if not records:
+        raise SystemExit(f"{run}: the {which} models never had two allowed actions to choose from")
     g = np.array(records)
     rel = g[:, 0] / np.maximum(g[:, 1], 1e-9)
     return {
