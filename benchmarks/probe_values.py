@@ -23,9 +23,10 @@ from typing import Any
 import numpy as np
 import torch as th
 
-from gantry_sb3.config.run import load_run_config
+from gantry_sb3.config.run import run_config_from_file
 from gantry_sb3.learning.evaluation import load_agent
 from gantry_sb3.learning.players import ModelCoPlayer, PerLoader
+from gantry_sb3.learning.rundir import RunDirectory
 from gantry_sb3.sim import make_line
 from gantry_sb3.sim.episode import run_episode
 
@@ -55,21 +56,22 @@ class GapRecorder:
         return action, None
 
 
-def gaps(run: Path, which: str, seed: int, hours: float) -> dict[str, float]:
-    cfg = load_run_config(config=run / "config.yaml")
+def gaps(run: RunDirectory, which: str, seed: int, hours: float) -> dict[str, float]:
+    cfg = run_config_from_file(run.config_path)
     if cfg.training.sarl or cfg.agent.algo != "dqn":
-        raise SystemExit(f"{run}: probe_values reads per-loader DQN models only")
+        raise SystemExit(f"{run.root}: probe_values reads per-loader DQN models only")
     records: list[tuple[float, float]] = []
     players = [
-        ModelCoPlayer(GapRecorder(load_agent(run / f"agent_{i}" / f"{which}.zip"), records), i,
-                      cfg.env)
-        for i in range(len(cfg.line.loaders))
-    ]  # fmt: skip
+        ModelCoPlayer(GapRecorder(load_agent(run.model_path(i, which)), records), i, cfg.env)
+        for i in run.agent_indices()
+    ]
     line = make_line(cfg.line, seed)
     line.reset(seed)
     stats = run_episode(line, PerLoader(players), until=hours * 3600.0)
     if not records:
-        raise SystemExit(f"{run}: the {which} models never had two allowed actions to choose from")
+        raise SystemExit(
+            f"{run.root}: the {which} models never had two allowed actions to choose from"
+        )
     g = np.array(records)
     rel = g[:, 0] / np.maximum(g[:, 1], 1e-9)
     return {
@@ -81,7 +83,7 @@ def gaps(run: Path, which: str, seed: int, hours: float) -> dict[str, float]:
     }
 
 
-def drift(run: Path) -> dict[str, float]:
+def drift(run: RunDirectory) -> dict[str, float]:
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     def at(scalars: list[Any], frac: float) -> float:
@@ -90,7 +92,7 @@ def drift(run: Path) -> dict[str, float]:
         return float(np.mean([s.value for s in window]))
 
     rows = []
-    for a in sorted((run / "tensorboard").glob("agent_*_1")):
+    for a in sorted(run.tensorboard.glob("agent_*_1")):
         events = EventAccumulator(str(a), size_guidance={"scalars": 0})
         events.Reload()
         tags = events.Tags()["scalars"]
@@ -98,7 +100,9 @@ def drift(run: Path) -> dict[str, float]:
             q, ret = events.Scalars("train/q_max_mean"), events.Scalars("rollout/ep_rew_mean")
             rows.append((at(q, 0.25), at(q, 1.0), at(ret, 0.25), at(ret, 1.0)))
     if not rows:
-        raise SystemExit(f"{run}: no agent has logged train/q_max_mean (tensorboard/agent_*_1)")
+        raise SystemExit(
+            f"{run.root}: no agent has logged train/q_max_mean (tensorboard/agent_*_1)"
+        )
     q_quarter, q_end, ret_quarter, ret_end = map(float, np.mean(rows, axis=0))
     return {"q_quarter": q_quarter, "q_end": q_end, "ret_quarter": ret_quarter, "ret_end": ret_end}
 
@@ -109,12 +113,20 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=10000)
     parser.add_argument("--hours", type=float, default=2.0)
     args = parser.parse_args()
-    for run in args.runs:
-        if not (run / "config.yaml").is_file():
-            raise SystemExit(f"{run}: not a run directory (no config.yaml)")
+    if args.hours <= 0:
+        parser.error("--hours > 0")
+    runs = [RunDirectory(path) for path in args.runs]
+    for run in runs:  # all checked before the first is probed
+        if not run.config_path.is_file() or not all(
+            run.model_path(i, w).is_file() for i in run.agent_indices() for w in ("best", "final")
+        ):
+            parser.error(
+                f"{run.root}: not a finished run (needs config.yaml and every best/final zip)"
+            )
+    for run in runs:
         d = drift(run)
         print(
-            f"{run.name}: q_max_mean {d['q_quarter']:.2f} -> {d['q_end']:.2f}, "
+            f"{run.root.name}: q_max_mean {d['q_quarter']:.2f} -> {d['q_end']:.2f}, "
             f"ep_rew_mean {d['ret_quarter']:.1f} -> {d['ret_end']:.1f}"
         )
         for which in ("best", "final"):

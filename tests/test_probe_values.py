@@ -48,8 +48,8 @@ def test_probing_leaves_the_greedy_episode_as_evaluate_plays_it(tmp_path: Path) 
     cfg = load_run_config(config=run.config_path)
     models = [load_agent(run.model_path(i, "final")) for i in (0, 1)]
     plain = evaluate_models(models, cfg.line, cfg.env, episodes=1, hours=0.5, seed=10000)
-    g = probe.gaps(run.root, "final", seed=10000, hours=0.5)
+    g = probe.gaps(run, "final", seed=10000, hours=0.5)
     assert g["throughput"] == plain.throughput_per_hour.mean
     assert g["gap"] >= 0.0 and 0.0 <= g["within_1pct"] <= 1.0
-    d = probe.drift(run.root)
+    d = probe.drift(run)
     assert np.isfinite(list(d.values())).all()
